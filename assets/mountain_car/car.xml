@@ -1,0 +1,53 @@
+<!-- A planar car: chassis on two driven wheels. One motor on a fixed tendon turns both
+     wheels; its torque limit is set by the task so the car cannot climb the steepest
+     part of the hill directly. The root body moves in the x-z plane. -->
+<mujoco model="car">
+  <asset>
+    <material name="paint_red" rgba="0.85 0.15 0.12 1" specular="0.3" reflectance="0"/>
+    <material name="paint_blue" rgba="0.15 0.35 0.85 1" specular="0.3" reflectance="0"/>
+    <material name="tyre" rgba="0.08 0.08 0.08 1" specular="0.1" reflectance="0"/>
+    <material name="hub" rgba="0.75 0.75 0.78 1" reflectance="0"/>
+  </asset>
+  <default>
+    <default class="wheel">
+      <joint type="hinge" axis="0 1 0" damping="0.00002"/>
+      <geom type="cylinder" size="0.06 0.09" euler="90 0 0" material="tyre" mass="0.05"
+            friction="1.5 0.005 0.0001" condim="3"/>
+    </default>
+    <default class="decor">
+      <geom contype="0" conaffinity="0" mass="0"/>
+    </default>
+  </default>
+  <worldbody>
+    <body name="chassis">
+      <joint name="slide_x" type="slide" axis="1 0 0"/>
+      <joint name="slide_z" type="slide" axis="0 0 1"/>
+      <joint name="pitch" type="hinge" axis="0 1 0"/>
+      <geom name="chassis" type="box" size="0.15 0.08 0.035" material="paint_red" mass="1"
+            contype="0" conaffinity="0"/>
+      <geom name="cabin" class="decor" type="box" size="0.07 0.075 0.03" pos="-0.02 0 0.06"
+            material="paint_blue"/>
+      <body name="rear_wheel" pos="-0.1 0 -0.035">
+        <joint name="rear_wheel" class="wheel"/>
+        <geom name="rear_wheel" class="wheel"/>
+        <geom name="rear_hub" class="decor" type="cylinder" size="0.025 0.092" euler="90 0 0"
+              material="hub"/>
+      </body>
+      <body name="front_wheel" pos="0.1 0 -0.035">
+        <joint name="front_wheel" class="wheel"/>
+        <geom name="front_wheel" class="wheel"/>
+        <geom name="front_hub" class="decor" type="cylinder" size="0.025 0.092" euler="90 0 0"
+              material="hub"/>
+      </body>
+    </body>
+  </worldbody>
+  <tendon>
+    <fixed name="drive">
+      <joint joint="rear_wheel" coef="1"/>
+      <joint joint="front_wheel" coef="1"/>
+    </fixed>
+  </tendon>
+  <actuator>
+    <motor name="throttle" tendon="drive" ctrlrange="-1 1" ctrllimited="true" gear="0.05"/>
+  </actuator>
+</mujoco>

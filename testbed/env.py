@@ -1,0 +1,171 @@
+"""The Gymnasium base class every testbed task derives from.
+
+The base owns what is the same for every task: frame skip, seeding, action
+validation, observation modes (``pixels`` rendered by a lazily created, reused
+observation camera), ``render_mode="rgb_array"`` and closing GL contexts. A task
+supplies the physics and the domain: spaces, reset randomisation, reward,
+termination and the ground truth that goes in ``info``.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from testbed.physics import Physics
+from testbed.rendering import QUALITIES, CameraRenderer
+
+PIXELS = "pixels"
+
+
+def _image_size(value, name: str) -> tuple[int, int]:
+    """Accept ``64`` or ``(height, width)``; reject anything else with the reason."""
+    size = (value, value) if isinstance(value, (int, np.integer)) else tuple(value)
+    if len(size) != 2 or not all(isinstance(s, (int, np.integer)) and 8 <= s <= 4096 for s in size):
+        raise ValueError(f"{name} must be an int or (height, width) of ints in [8, 4096], "
+                         f"got {value!r}")
+    return int(size[0]), int(size[1])
+
+
+class MujocoEnv(gym.Env):
+    """A MuJoCo task as a Gymnasium environment.
+
+    Subclasses set ``observation_modes`` and ``observation_camera`` and implement
+    the ``_task_*`` hooks. ``physics`` must be built before ``super().__init__``.
+    """
+
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"], "render_fps": 50}
+    observation_modes: tuple[str, ...] = (PIXELS,)
+    observation_camera: str = ""
+    render_camera: str = ""
+
+    def __init__(self, physics: Physics, *, frame_skip: int, obs_mode: str,
+                 render_mode: str | None = None, image_size=64, render_size=(240, 320),
+                 render_quality: str = "fast"):
+        if obs_mode not in self.observation_modes:
+            raise ValueError(f"unknown obs_mode {obs_mode!r}; {type(self).__name__} supports "
+                             f"{', '.join(self.observation_modes)}")
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise ValueError(f"render_mode must be None or 'rgb_array', got {render_mode!r}")
+        if render_quality not in QUALITIES:
+            raise ValueError(f"render_quality must be one of {QUALITIES}, got {render_quality!r}")
+        if not isinstance(frame_skip, (int, np.integer)) or frame_skip < 1:
+            raise ValueError(f"frame_skip must be a positive int, got {frame_skip!r}")
+        self.physics = physics
+        self.frame_skip = int(frame_skip)
+        self.obs_mode = obs_mode
+        self.render_mode = render_mode
+        self.image_size = _image_size(image_size, "image_size")
+        self.render_size = _image_size(render_size, "render_size")
+        self.render_quality = render_quality
+        self._observation_renderer: CameraRenderer | None = None
+        self._video_renderer: CameraRenderer | None = None
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
+        self.observation_space = (self._pixel_space() if obs_mode == PIXELS
+                                  else self._task_observation_space(obs_mode))
+
+    # ----- the task's hooks -------------------------------------------------------
+    def _task_observation_space(self, mode: str) -> gym.spaces.Space:
+        raise NotImplementedError
+
+    def _task_observation(self, mode: str) -> np.ndarray:
+        raise NotImplementedError
+
+    def _task_reset(self, options: dict[str, Any]) -> None:
+        """Randomise the initial state from ``self.np_random``."""
+        raise NotImplementedError
+
+    def _task_apply_action(self, action) -> None:
+        raise NotImplementedError
+
+    def _task_reward(self) -> tuple[float, bool]:
+        """(reward, terminated) after a step."""
+        raise NotImplementedError
+
+    def _task_info(self) -> dict[str, Any]:
+        """Ground truth for ``info``: the learner never needs it, tests and logs do."""
+        raise NotImplementedError
+
+    # ----- Gymnasium API -----------------------------------------------------------
+    @property
+    def dt(self) -> float:
+        return self.physics.timestep * self.frame_skip
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        self.physics.reset()
+        self._task_reset(dict(options or {}))
+        self.physics.forward()
+        return self._observation(), self._task_info()
+
+    def step(self, action):
+        self._check_action(action)
+        self._task_apply_action(action)
+        self.physics.step(self.frame_skip)
+        reward, terminated = self._task_reward()
+        return self._observation(), float(reward), bool(terminated), False, self._task_info()
+
+    def render(self):
+        if self.render_mode != "rgb_array":
+            return None
+        if self._video_renderer is None:
+            height, width = self.render_size
+            self._video_renderer = CameraRenderer(self.physics.model, height, width,
+                                                  self.render_quality, self.render_camera)
+        return self._video_renderer.render(self.physics.data)
+
+    def close(self):
+        for renderer in (self._observation_renderer, self._video_renderer):
+            if renderer is not None:
+                renderer.close()
+        self._observation_renderer = self._video_renderer = None
+
+    # ----- shared machinery ----------------------------------------------------------
+    def _pixel_space(self) -> gym.spaces.Box:
+        return gym.spaces.Box(0, 255, (*self.image_size, 3), dtype=np.uint8)
+
+    def render_observation(self) -> np.ndarray:
+        """The observation camera's frame at ``image_size``, whatever ``obs_mode`` is."""
+        if self._observation_renderer is None:
+            height, width = self.image_size
+            self._observation_renderer = CameraRenderer(self.physics.model, height, width, "fast",
+                                                        self.observation_camera)
+        return self._observation_renderer.render(self.physics.data)
+
+    def _observation(self) -> np.ndarray:
+        if self.obs_mode == PIXELS:
+            return self.render_observation()
+        return self._task_observation(self.obs_mode)
+
+    def _check_action(self, action) -> None:
+        """Reject actions outside the space before they reach the physics."""
+        space = self.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            ok = (isinstance(action, (int, np.integer)) and not isinstance(action, bool)) or (
+                isinstance(action, np.ndarray) and action.shape == ()
+                and np.issubdtype(action.dtype, np.integer))
+            if not ok or not space.contains(action):
+                raise ValueError(f"invalid action {action!r}: expected an integer in "
+                                 f"[{space.start}, {space.start + space.n - 1}] for {space}")
+            return
+        if isinstance(space, gym.spaces.Box):
+            try:
+                value = np.asarray(action, dtype=np.float64)
+            except (TypeError, ValueError) as error:
+                raise ValueError(f"invalid action {action!r}: expected numbers for {space}") \
+                    from error
+            if value.shape != space.shape:
+                raise ValueError(f"invalid action shape {value.shape}: expected {space.shape} "
+                                 f"for {space}")
+            if not np.all(np.isfinite(value)):
+                raise ValueError(f"invalid action {value.tolist()}: NaN or infinite components")
+            if np.any(value < space.low) or np.any(value > space.high):
+                raise ValueError(f"action {value.tolist()} is outside {space}: each component "
+                                 f"must lie in [{space.low.tolist()}, {space.high.tolist()}]")
+            return
+        if not space.contains(action):
+            raise ValueError(f"invalid action {action!r} for {space}")
+
+

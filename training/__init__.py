@@ -1,0 +1,5 @@
+"""Learning and acting: the state-space model, free-energy loss, trainer, planner and agent.
+
+Filled in by the model (issue 6) and planner (issue 7) work; it reaches environments only
+through ``gymnasium.make`` and datasets only through their files, never mujoco.
+"""

@@ -1,0 +1,42 @@
+"""Write frames to a GIF or MP4 with imageio, atomically (a temporary file, then a rename)."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import tempfile
+from collections.abc import Iterable
+
+import imageio.v3 as iio
+import numpy as np
+
+VIDEO_SUFFIXES = (".gif", ".mp4")
+
+
+def check_video_path(path) -> pathlib.Path:
+    path = pathlib.Path(path)
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise ValueError(f"video file must end in {' or '.join(VIDEO_SUFFIXES)}, got {str(path)!r}")
+    return path
+
+
+def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:
+    """Encode ``frames`` (H, W, 3 uint8) to ``path``; the file appears only when complete."""
+    path = check_video_path(path)
+    stack = np.stack(list(frames))
+    if stack.ndim != 4 or stack.shape[-1] != 3 or stack.dtype != np.uint8:
+        raise ValueError(f"frames must be (T, H, W, 3) uint8, got {stack.shape} {stack.dtype}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    handle, temporary = tempfile.mkstemp(suffix=path.suffix, dir=path.parent, prefix=".partial-")
+    os.close(handle)
+    try:
+        if path.suffix.lower() == ".gif":
+            iio.imwrite(temporary, stack, extension=".gif", duration=1000.0 / fps, loop=0)
+        else:
+            iio.imwrite(temporary, stack, extension=".mp4", fps=fps, codec="libx264",
+                        macro_block_size=1)
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+    return path
