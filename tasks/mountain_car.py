@@ -126,13 +126,15 @@ def hill_mesh(half_depth: float, base: float, columns: int = 96):
     The heightfield is what the wheels touch, but llvmpipe draws a static mesh of a
     few hundred triangles about twice as fast; the heightfield sits in a hidden group.
     """
-    xs = np.linspace(_HILL_CENTRE_X - _HILL_HALF_WIDTH, _HILL_CENTRE_X + _HILL_HALF_WIDTH, columns)
+    xs = np.linspace(_HILL_CENTRE_X - _HILL_HALF_WIDTH, _HILL_CENTRE_X + _HILL_HALF_WIDTH,
+                     columns)
     top = hill_height(xs) * METRES_PER_UNIT
     x = xs * METRES_PER_UNIT
     # four vertices per column: top front, top back, bottom front, bottom back
+    bottom = np.full_like(x, -base)
     rings = [np.stack([x, np.full_like(x, y), z], axis=1)
-             for y, z in ((-half_depth, top), (half_depth, top),
-                          (-half_depth, np.full_like(x, -base)), (half_depth, np.full_like(x, -base)))]
+             for y, z in ((-half_depth, top), (half_depth, top), (-half_depth, bottom),
+                          (half_depth, bottom))]
     vertices = np.concatenate(rings)
     tf, tb, bf, bb = (np.arange(columns) + k * columns for k in range(4))
     faces = []

@@ -100,8 +100,8 @@ def cmd_render(args) -> None:
                              render_size=args.size, render_quality=args.quality)
     write_video(episode.frames, out, episode.fps)
     outcome = "reached the goal" if episode.final_info.get("success") else "did not reach the goal"
-    print(f"{env_id}, {args.policy} policy: {episode.steps} steps, return {episode.total_reward:.1f}, "
-          f"{outcome}")
+    print(f"{env_id}, {args.policy} policy: {episode.steps} steps, "
+          f"return {episode.total_reward:.1f}, {outcome}")
     print(f"wrote {out.resolve()}")
 
 
@@ -133,8 +133,8 @@ def cmd_demo(args) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from testbed.gl import QUALITIES
     from testbed.policies import POLICIES
-    from testbed.rendering import QUALITIES
 
     parser = argparse.ArgumentParser(
         prog="testbed", description="MuJoCo tasks for active inference, rendered off-screen.",

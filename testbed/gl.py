@@ -18,6 +18,8 @@ import os
 import sys
 
 BACKENDS = ("egl", "osmesa")
+#: Render settings: "fast" for observation cameras, "high" for videos meant for people.
+QUALITIES = ("fast", "high")
 
 DEBIAN_PACKAGES = {
     "egl": ("libegl1", "libegl-mesa0", "libgl1-mesa-dri", "libopengl0"),

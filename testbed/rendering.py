@@ -15,7 +15,7 @@ import numpy as np
 
 from testbed import gl
 
-QUALITIES = ("fast", "high")
+QUALITIES = gl.QUALITIES
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,12 +33,13 @@ def record_episode(env_id: str, policy: str, steps: int, *, seed: int = 0,
         observation, info = env.reset(seed=seed)
         frames = [env.render()]
         total, terminated = 0.0, False
-        for step in range(1, steps + 1):
+        for _ in range(steps):
             observation, reward, terminated, truncated, info = env.step(act(observation))
             total += reward
             frames.append(env.render())
             if stop_at_end and (terminated or truncated):
                 break
-        return Episode(frames, step, total, terminated, info, env.metadata["render_fps"])
+        return Episode(frames, len(frames) - 1, total, terminated, info,
+                       env.metadata["render_fps"])
     finally:
         env.close()

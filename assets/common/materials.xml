@@ -7,6 +7,7 @@
              width="64" height="64"/>
     <material name="grass" texture="grass" texrepeat="8 8" reflectance="0"/>
     <material name="sky" rgba="0.45 0.65 0.9 1" emission="0.25" specular="0" reflectance="0"/>
+    <material name="lawn" rgba="0.27 0.55 0.22 1" specular="0" reflectance="0"/>
     <material name="hill" rgba="0.33 0.62 0.27 1" specular="0.1" reflectance="0"/>
     <material name="earth" rgba="0.55 0.42 0.28 1" reflectance="0"/>
     <material name="stone" rgba="0.45 0.45 0.48 1" reflectance="0"/>

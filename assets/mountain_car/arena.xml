@@ -5,7 +5,7 @@
   <include file="../common/materials.xml"/>
   <option timestep="0.005" integrator="implicitfast"/>
   <asset>
-    <hfield name="hill" nrow="2" ncol="512" size="2.0 0.3 1.8 0.1"/>
+    <hfield name="hill" nrow="2" ncol="256" size="2.0 0.3 1.8 0.1"/>
   </asset>
   <worldbody>
     <light name="sun" pos="0 -3 5" dir="0.2 0.5 -0.85" directional="true" castshadow="true"
@@ -13,7 +13,8 @@
     <camera name="side" pos="-0.6 -4.4 0.95" xyaxes="1 0 0 0 0 1" fovy="47"/>
     <geom name="backdrop" type="box" size="8 0.05 5" pos="0 6 1" material="sky" contype="0"
           conaffinity="0"/>
-    <geom name="ground" type="box" size="6 3 0.05" pos="0 0 -0.15" material="grass"/>
+    <geom name="ground" type="box" size="6 3 0.05" pos="0 0 -0.15" material="lawn" contype="0"
+          conaffinity="0"/>
     <!-- Collision only (group 3 is not drawn); the task adds a visual mesh of the same profile. -->
     <geom name="hill" type="hfield" hfield="hill" pos="-0.6 0 0" group="3" rgba="0.3 0.6 0.25 1"
           friction="1.5 0.005 0.0001"/>

@@ -1,0 +1,140 @@
+"""The mountain car is real physics, calibrated to be underactuated, and solvable by pumping."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import tasks
+from tasks.mountain_car import GOAL_POSITION, MAX_SPEED, VALLEY_POSITION
+from testbed.policies import make_policy
+
+
+def _episode(env, act, steps, **reset_options):
+    env.reset(seed=0, options=reset_options or None)
+    for step in range(1, steps + 1):
+        _, _, terminated, truncated, info = env.step(act())
+        if terminated:
+            return step, info
+        if truncated:
+            break
+    return None, info
+
+
+def test_car_is_moved_only_by_motor_gravity_and_contacts():
+    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    physics = env.unwrapped.physics
+    env.reset(seed=0)
+    touching = []
+    for _ in range(150):
+        env.step(tasks.expert_action(env))
+        assert not physics.has_external_forces()
+        touching.append(physics.wheels_on_hill())
+    # Fast over the convex crest the car may leave the road briefly, as a real one would.
+    assert np.mean(np.array(touching) >= 1) > 0.8
+    # At rest in the valley with the motor idle, both wheels sit on the hill and the car stays.
+    continuous = gym.make("testbed/MountainCarContinuous-v0", obs_mode="state")
+    continuous.reset(seed=0, options={"position": VALLEY_POSITION})
+    for _ in range(100):
+        _, _, _, _, info = continuous.step(np.zeros(1, dtype=np.float32))
+    assert continuous.unwrapped.physics.wheels_on_hill() == 2
+    assert abs(info["position"] - VALLEY_POSITION) < 5e-3
+
+
+def test_motor_drives_the_car_both_ways():
+    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    for action, sign in ((1, 1.0), (0, -1.0)):
+        env.reset(seed=0, options={"position": VALLEY_POSITION})
+        for _ in range(15):
+            _, _, _, _, info = env.step(action)
+        assert sign * (info["position"] - VALLEY_POSITION) > 0.03
+
+
+def test_full_throttle_right_from_rest_in_the_valley_never_reaches_the_goal():
+    env = gym.make("testbed/MountainCar-v0", obs_mode="state", max_episode_steps=500)
+    reached, info = _episode(env, lambda: 1, 500, position=VALLEY_POSITION)
+    assert reached is None
+    assert info["position"] < GOAL_POSITION - 0.3
+
+
+@pytest.mark.parametrize("start", np.linspace(-0.6, -0.4, 11).round(3).tolist())
+def test_energy_pumping_demonstrator_reaches_the_goal_within_200_steps(start):
+    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    reached, info = _episode(env, lambda: tasks.expert_action(env), 200, position=start)
+    assert reached is not None and info["success"]
+
+
+def test_switching_random_agent_succeeds_sometimes_but_not_mostly():
+    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    successes = 0
+    for episode in range(100):
+        act = make_policy("switching", env, seed=episode)
+        observation, _ = env.reset(seed=episode)
+        for _ in range(200):
+            observation, _, terminated, truncated, _ = env.step(act(observation))
+            if terminated or truncated:
+                break
+        successes += terminated
+    assert 0 < successes < 50
+
+
+def test_random_start_velocity_lets_some_starts_at_minus_half_reach_the_goal_throttling_right():
+    env = gym.make("testbed/MountainCarRandomVelocity-v0", obs_mode="state")
+    outcomes, speeds = [], []
+    for seed in range(40):
+        observation, info = env.reset(seed=seed, options={"position": -0.5})
+        speeds.append(abs(info["velocity"]))
+        for _ in range(200):
+            observation, _, terminated, truncated, info = env.step(1)
+            speeds.append(abs(info["velocity"]))
+            if terminated or truncated:
+                break
+        outcomes.append(terminated)
+    assert 0 < sum(outcomes) < len(outcomes)
+    assert max(speeds) < MAX_SPEED
+
+
+def test_noisy_position_has_the_configured_noise():
+    env = gym.make("testbed/MountainCar-v0", position_noise=0.05)
+    observation, info = env.reset(seed=0, options={"position": VALLEY_POSITION})
+    errors = [observation[0] - info["position"]]
+    for _ in range(199):
+        observation, _, _, _, info = env.step(0)
+        errors.append(observation[0] - info["position"])
+    assert 0.04 < np.std(errors) < 0.06
+
+
+@pytest.mark.parametrize(("kwargs", "message"), [
+    ({"obs_mode": "velocity"}, "unknown obs_mode 'velocity'"),
+    ({"position_noise": -1.0}, "position_noise must be"),
+    ({"initial_position_range": (0.0, -1.0)}, "initial_position_range must satisfy"),
+    ({"image_size": 0}, "image_size must be"),
+    ({"render_mode": "depth"}, "render_mode must be None or 'rgb_array'"),
+    ({"render_quality": "ultra"}, "render_quality must be one of"),
+])
+def test_bad_environment_arguments_are_rejected_clearly(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        gym.make("testbed/MountainCar-v0", **kwargs)
+
+
+@pytest.mark.parametrize("action", [2, -1, 1.0, "left", np.array([1, 0]), True])
+def test_bad_discrete_actions_are_rejected(action):
+    env = gym.make("testbed/MountainCar-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="invalid action"):
+        env.step(action)
+
+
+@pytest.mark.parametrize(("action", "message"), [
+    (np.array([np.nan], dtype=np.float32), "NaN or infinite"),
+    (np.array([np.inf], dtype=np.float32), "NaN or infinite"),
+    (np.array([1.5], dtype=np.float32), "outside Box"),
+    (np.array([0.5, 0.5], dtype=np.float32), "invalid action shape"),
+    ("fast", "expected numbers"),
+])
+def test_bad_continuous_actions_are_rejected(action, message):
+    env = gym.make("testbed/MountainCarContinuous-v0")
+    env.reset(seed=0)
+    before = env.unwrapped.physics.data.qpos.copy()
+    with pytest.raises(ValueError, match=message):
+        env.step(action)
+    np.testing.assert_array_equal(env.unwrapped.physics.data.qpos, before)

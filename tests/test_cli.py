@@ -1,0 +1,84 @@
+"""The command line: list, info, render and bench, and its errors."""
+
+import json
+import subprocess
+import sys
+
+import imageio.v3 as iio
+import pytest
+
+from testbed.cli import main
+
+
+def test_list_names_every_id_with_a_description(capsys):
+    import tasks
+
+    assert main(["list"]) == 0
+    output = capsys.readouterr().out
+    for env_id, description in tasks.DESCRIPTIONS.items():
+        assert env_id in output and description in output
+
+
+def test_list_does_not_import_torch_or_mujoco():
+    code = ("import sys; from testbed.cli import main; main(['list']); "
+            "assert 'torch' not in sys.modules and 'mujoco' not in sys.modules, sys.modules.keys()")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            timeout=120)
+    assert result.returncode == 0, result.stderr
+
+
+def test_info_reports_the_gl_renderer(capsys):
+    assert main(["info"]) == 0
+    output = capsys.readouterr().out
+    assert "GL renderer:" in output and "MUJOCO_GL=" in output
+
+
+@pytest.mark.parametrize("suffix", [".gif", ".mp4"])
+def test_render_writes_a_video_of_the_episode(tmp_path, capsys, suffix):
+    out = tmp_path / f"car{suffix}"
+    assert main(["render", "testbed/MountainCar-v0", "--policy", "switching", "--steps", "12",
+                 "--size", "48x64", "--quality", "fast", "--out", str(out)]) == 0
+    frames = iio.imread(out, index=None)
+    assert frames.shape[1:3] == (48, 64)
+    # the GIF encoder merges identical consecutive frames; MP4 keeps all 13 (reset + 12 steps)
+    assert frames.shape[0] == 13 if suffix == ".mp4" else 1 < frames.shape[0] <= 13
+    assert str(out) in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (["render", "testbed/Nope-v0", "--out", "x.gif"], "unknown environment id"),
+    (["render", "testbed/MountainCar-v0", "--out", "x.avi"], "must end in .gif or .mp4"),
+])
+def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("argv", [["render", "testbed/MountainCar-v0", "--out", "x.gif",
+                                   "--steps", "0"],
+                                  ["render", "testbed/MountainCar-v0", "--out", "x.gif",
+                                   "--size", "3x3"],
+                                  ["render", "testbed/MountainCar-v0", "--out", "x.gif",
+                                   "--policy", "greedy"]])
+def test_argument_types_are_checked_before_any_work(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert "error:" in capsys.readouterr().err
+
+
+def test_bench_json_rows_have_name_unit_median(capsys):
+    assert main(["bench", "--steps", "50", "--repeats", "2", "--memory-resets", "20",
+                 "--json"]) == 0
+    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    names = [row["name"] for row in rows]
+    assert "gymnasium/MountainCar-v0 state" in names
+    assert "testbed/MountainCar-v0 pixels 64x64" in names
+    assert "testbed/MountainCar-v0 pixels 96x96" in names
+    for row in rows:
+        assert {"name", "unit", "median"} <= set(row)
+        assert row["median"] > 0 or row["unit"] == "MB"
+    pixel_row = next(row for row in rows if "pixels" in row["name"])
+    assert pixel_row["geoms"] > 0 and pixel_row["lights"] >= 1 and pixel_row["renderer"]
