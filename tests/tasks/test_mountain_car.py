@@ -3,6 +3,8 @@
 import gymnasium as gym
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import tasks
 from tasks.mountain_car import GOAL_POSITION, MAX_SPEED, VALLEY_POSITION
@@ -138,3 +140,25 @@ def test_bad_continuous_actions_are_rejected(action, message):
     with pytest.raises(ValueError, match=message):
         env.step(action)
     np.testing.assert_array_equal(env.unwrapped.physics.data.qpos, before)
+
+
+_CONTINUOUS = gym.make("testbed/MountainCarContinuous-v0", obs_mode="state")  # shared by examples
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.lists(st.floats(allow_nan=True, allow_infinity=True, width=32), min_size=1,
+                max_size=3))
+def test_any_continuous_action_is_either_applied_or_rejected_before_stepping(values):
+    env = _CONTINUOUS
+    env.reset(seed=0)
+    action = np.array(values, dtype=np.float32)
+    valid = action.shape == (1,) and bool(np.all(np.isfinite(action))) and abs(action[0]) <= 1
+    before = env.unwrapped.physics.data.time
+    if valid:
+        env.step(action)
+        assert env.unwrapped.physics.data.time > before
+    else:
+        with pytest.raises(ValueError):
+            env.step(action)
+        assert env.unwrapped.physics.data.time == before
+
