@@ -27,6 +27,7 @@ METRES_PER_UNIT = 2.0
 MIN_POSITION, MAX_POSITION = -1.2, 0.6
 VALLEY_POSITION = -math.pi / 6  # the minimum of sin(3x), about -0.524
 GOAL_POSITION = 0.45
+MAX_START_SPEED = 3.0  # units/s; faster starts can throw the car past the wall
 MAX_SPEED = 5.0  # units/s; the hill and motor cannot give more (checked in tests)
 THROTTLE_LEFT, THROTTLE_RIGHT = 0, 1
 GRAVITY = 9.81
@@ -50,7 +51,8 @@ class MountainCarConfig:
 
     motor_gear: float = 0.13  # N m per unit of throttle on each wheel (about 0.37 g of thrust)
     frame_skip: int = 6  # 0.005 s physics steps, so the agent acts every 0.03 s
-    wall_clearance: float = 0.125  # m between the wall's face and the car's centre at x=-1.2
+    wall_clearance: float = 0.09  # m, wall face to the car centre at x = -1.2; under the car's
+    # smallest half-extent in any pose, so x >= -1.2 even after a crash
 
 
 def default_config() -> MountainCarConfig:
@@ -171,7 +173,7 @@ def build_scene(config: MountainCarConfig) -> mjcf.RootElement:
                         material="hill", contype=0, conaffinity=0)
     wall = arena.find("geom", "left_wall")
     wall_x = MIN_POSITION * METRES_PER_UNIT - config.wall_clearance - wall.size[0]
-    wall.pos = [wall_x, 0, hill_height(MIN_POSITION) * METRES_PER_UNIT + 0.2]
+    wall.pos = [wall_x, 0, hill_height(MIN_POSITION) * METRES_PER_UNIT + 1.2]
     flag = arena.find("body", "flag")
     flag.pos = [GOAL_POSITION * METRES_PER_UNIT, 0,
                 hill_height(GOAL_POSITION) * METRES_PER_UNIT]
@@ -206,7 +208,7 @@ class MountainCarEnv(MujocoEnv):
         self.initial_position_range = _interval(initial_position_range, "initial_position_range",
                                                 (MIN_POSITION, GOAL_POSITION))
         self.initial_velocity_range = _interval(initial_velocity_range, "initial_velocity_range",
-                                                (-MAX_SPEED, MAX_SPEED))
+                                                (-MAX_START_SPEED, MAX_START_SPEED))
         self.continuous = bool(continuous)
         self.position_noise = float(position_noise)
         self.config = config

@@ -28,7 +28,6 @@ DEBIAN_PACKAGES = {
 
 _EGL_PLATFORM_DEVICE_EXT = 0x313F
 _EGL_EXTENSIONS = 0x3055
-_EGL_SUCCESS = 0x3000
 
 
 class RenderBackendError(RuntimeError):

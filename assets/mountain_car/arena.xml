@@ -18,7 +18,7 @@
     <!-- Collision only (group 3 is not drawn); the task adds a visual mesh of the same profile. -->
     <geom name="hill" type="hfield" hfield="hill" pos="-0.6 0 0" group="3" rgba="0.3 0.6 0.25 1"
           friction="1.5 0.005 0.0001"/>
-    <geom name="left_wall" type="box" size="0.05 0.3 0.6" pos="-2.6 0 1.5" material="stone"/>
+    <geom name="left_wall" type="box" size="0.05 0.3 1.5" pos="-2.6 0 1.5" material="stone"/>
     <body name="flag" pos="0.9 0 0">
       <geom name="flag_pole" type="cylinder" size="0.012 0.2" pos="0 0.12 0.2" material="pole"
             contype="0" conaffinity="0"/>

@@ -23,8 +23,8 @@
       <joint name="slide_x" type="slide" axis="1 0 0"/>
       <joint name="slide_z" type="slide" axis="0 0 1"/>
       <joint name="pitch" type="hinge" axis="0 1 0"/>
-      <geom name="chassis" type="box" size="0.15 0.08 0.035" material="paint_red" mass="1"
-            contype="0" conaffinity="0"/>
+      <!-- The chassis collides too, so a car that flips over rests on its roof. -->
+      <geom name="chassis" type="box" size="0.15 0.08 0.035" material="paint_red" mass="1"/>
       <geom name="cabin" class="decor" type="box" size="0.07 0.075 0.03" pos="-0.02 0 0.06"
             material="paint_blue"/>
       <body name="rear_wheel" pos="-0.1 0 -0.035">

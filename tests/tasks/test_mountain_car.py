@@ -95,6 +95,17 @@ def test_random_start_velocity_lets_some_starts_at_minus_half_reach_the_goal_thr
     assert max(speeds) < MAX_SPEED
 
 
+def test_crashing_into_the_wall_at_full_start_speed_keeps_the_state_inside_its_space():
+    env = gym.make("testbed/MountainCarRandomVelocity-v0", obs_mode="state")
+    for seed in range(30):
+        observation, _ = env.reset(seed=seed)
+        for step in range(200):
+            observation, _, terminated, truncated, _ = env.step(0 if seed % 2 else step // 40 % 2)
+            assert env.observation_space.contains(observation), observation
+            if terminated or truncated:
+                break
+
+
 def test_noisy_position_has_the_configured_noise():
     env = gym.make("testbed/MountainCar-v0", position_noise=0.05)
     observation, info = env.reset(seed=0, options={"position": VALLEY_POSITION})
