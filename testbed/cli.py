@@ -7,14 +7,20 @@ them, so ``testbed list`` starts fast.
 from __future__ import annotations
 
 import argparse
+import json
 import pathlib
 import sys
+
+import numpy as np
 
 EXAMPLES = """examples:
   testbed list
   testbed info
   testbed render testbed/MountainCar-v0 --policy expert --steps 200 --out car.gif
   testbed bench --json
+  testbed generate testbed/MountainCar-v0 --episodes 100 --policy switching --seed 0 \
+      --workers 2 --out data/mc-switching
+  testbed dataset info data/mc-switching
   testbed demo --out runs/demo
 """
 
@@ -115,6 +121,85 @@ def cmd_bench(args) -> None:
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
+def _env_kwargs(pairs: list[str] | None) -> dict:
+    """``key=value`` pairs, values parsed as JSON when they can be (``image_size=96``)."""
+    kwargs = {}
+    for pair in pairs or []:
+        key, sep, value = pair.partition("=")
+        if not sep or not key:
+            raise CommandError(f"--env-kwarg expects key=value, got {pair!r}")
+        try:
+            kwargs[key] = json.loads(value)
+        except json.JSONDecodeError:
+            kwargs[key] = value
+    return kwargs
+
+
+def cmd_generate(args) -> None:
+    import tasks  # noqa: F401  (registers the ids)
+    from testbed import datasets
+
+    _check_env_id(args.env_id)
+    kwargs = _env_kwargs(args.env_kwarg)
+    if args.obs_mode:
+        kwargs["obs_mode"] = args.obs_mode
+    request = datasets.GenerationRequest(args.env_id, args.episodes, args.policy, args.seed,
+                                         args.max_steps, args.noise, kwargs, args.jpeg)
+    bar = _progress_bar(args.episodes, "episodes")
+    try:
+        summary = datasets.generate(args.out, request, workers=args.workers, resume=args.resume,
+                                    overwrite=args.overwrite,
+                                    progress=lambda episode, published: bar.update(1))
+    except datasets.DatasetError as error:
+        raise CommandError(str(error)) from error
+    finally:
+        bar.close()
+    print(f"{summary['episodes']} episodes, {summary['steps']} steps in {args.out} "
+          f"({summary['frames_per_second']:.0f} frames/s over {summary['new_frames']} new frames)")
+
+
+def _progress_bar(total: int, unit: str):
+    from tqdm import tqdm
+
+    return tqdm(total=total, unit=unit.rstrip("s"), dynamic_ncols=True,
+                disable=None)  # disabled when stderr is not a terminal
+
+
+def cmd_dataset_info(args) -> None:
+    from testbed import datasets
+
+    try:
+        summary = datasets.summarize(args.directory)
+    except datasets.DatasetError as error:
+        raise CommandError(str(error)) from error
+    if args.json:
+        print(json.dumps(summary))
+        return
+    for key, value in summary.items():
+        print(f"{key:<13} {value:.3f}" if isinstance(value, float) else f"{key:<13} {value}")
+
+
+def cmd_dataset_render(args) -> None:
+    from testbed import datasets
+    from viz.video import check_video_path, write_video
+
+    try:
+        out = check_video_path(args.out)
+        dataset = datasets.open_dataset(args.directory)
+    except (ValueError, datasets.DatasetError) as error:
+        raise CommandError(str(error)) from error
+    if not 0 <= args.episode < dataset.total_episodes:
+        raise CommandError(f"--episode must be in [0, {dataset.total_episodes - 1}], "
+                           f"got {args.episode}")
+    episode = next(iter(dataset.iterate_episodes([args.episode])))
+    frames = episode.observations
+    if not (isinstance(frames, np.ndarray) and frames.ndim == 4 and frames.shape[-1] == 3):
+        raise CommandError("this dataset has no image observations to render; generate it with "
+                           "--obs-mode pixels")
+    write_video(list(frames), out, args.fps)
+    print(f"wrote {out.resolve()} ({len(frames)} frames)")
+
+
 def cmd_demo(args) -> None:
     """The main job; later issues grow it into generate, train, plan and act."""
     import tasks  # noqa: F401  (registers the ids)
@@ -171,6 +256,42 @@ def build_parser() -> argparse.ArgumentParser:
                      help="resets (each with a render) for the memory row; 0 skips it")
     sub.add_argument("--json", action="store_true", help="one JSON object per row")
     sub.set_defaults(run=cmd_bench)
+
+    sub = commands.add_parser(
+        "generate", help="record rollouts into a Minari dataset (parallel, resumable)",
+        epilog="example: testbed generate testbed/MountainCar-v0 --episodes 100 "
+               "--policy switching --seed 0 --workers 2 --out data/mc")
+    sub.add_argument("env_id")
+    sub.add_argument("--episodes", type=_positive, required=True)
+    sub.add_argument("--max-steps", type=_positive, help="episode limit (default: the id's own)")
+    sub.add_argument("--policy", choices=POLICIES, default="switching")
+    sub.add_argument("--noise", type=float, default=0.0,
+                     help="probability of replacing the policy's action by a random one")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--workers", type=_positive, default=1, help="local worker processes")
+    sub.add_argument("--out", required=True, help="dataset folder")
+    mode = sub.add_mutually_exclusive_group()
+    mode.add_argument("--resume", action="store_true", help="finish an interrupted run")
+    mode.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    sub.add_argument("--obs-mode", help="observation mode, e.g. pixels or state")
+    sub.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE",
+                     help="extra keyword for gymnasium.make (repeatable)")
+    sub.add_argument("--jpeg", action="store_true",
+                     help="store images JPEG-encoded (lossy, quality 75) instead of raw")
+    sub.set_defaults(run=cmd_generate)
+
+    dataset = commands.add_parser("dataset", help="inspect a dataset").add_subparsers(
+        dest="dataset_command", required=True, metavar="ACTION")
+    sub = dataset.add_parser("info", help="episodes, steps, bytes, policy, returns, success")
+    sub.add_argument("directory")
+    sub.add_argument("--json", action="store_true")
+    sub.set_defaults(run=cmd_dataset_info)
+    sub = dataset.add_parser("render", help="an episode's image observations to GIF/MP4")
+    sub.add_argument("directory")
+    sub.add_argument("--episode", type=int, default=0)
+    sub.add_argument("--out", required=True)
+    sub.add_argument("--fps", type=float, default=30.0)
+    sub.set_defaults(run=cmd_dataset_render)
 
     sub = commands.add_parser("demo", help="the main job: an expert mountain-car episode on video")
     sub.add_argument("--out", default="runs/demo", help="output folder")

@@ -76,6 +76,7 @@ class CameraRenderer:
         self.height, self.width, self.quality = height, width, quality
         self._model = model
         self._thread = threading.get_ident()
+        self._current_thread = threading.get_ident  # still callable during interpreter teardown
         saved = (model.vis.global_.offwidth, model.vis.global_.offheight,
                  model.vis.quality.shadowsize, model.vis.quality.offsamples)
         fast = quality == "fast"
@@ -115,5 +116,5 @@ class CameraRenderer:
             renderer.close()
 
     def __del__(self):
-        if threading.get_ident() == getattr(self, "_thread", None):
+        if hasattr(self, "_thread") and self._current_thread() == self._thread:
             self.close()

@@ -1,0 +1,476 @@
+"""Record rollouts into Minari datasets, in parallel, resumable after a kill at any moment.
+
+Layout of a dataset folder (it loads with ``minari.MinariDataset(DIR)``)::
+
+    DIR/metadata.json        Minari's metadata plus ours; replaced atomically
+    DIR/main_data.hdf5       an index of HDF5 external links, one per published episode;
+                             rebuilt in a temporary file and renamed over the old one
+    DIR/episodes/000042/     episode 42 as a one-episode Minari storage, written by a worker
+                             in DIR/staging/ and renamed here only when complete
+    DIR/generation.json      the request, so that --resume can check it continues the same run
+
+Episode ``i`` always runs with seeds derived from ``(seed, i)``, so the contents do not
+depend on the number of workers. Episodes are published in index order: a reader sees
+episodes ``0..n-1`` and never a half-written one. A kill leaves at most unpublished but
+complete shards (reused by ``--resume``) and staging folders (deleted by it).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import dataclasses
+import json
+import multiprocessing
+import os
+import pathlib
+import shutil
+import signal
+import tempfile
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import h5py
+import numpy as np
+
+FAULT_ENV = "TESTBED_FAULT"  # "<point>:<n>": SIGKILL this process the n-th time <point> is reached
+FAULT_POINTS = ("mid-episode", "episode-write", "index-write", "metadata-write")
+_fault_counts: dict[str, int] = {}
+
+
+class DatasetError(ValueError):
+    """A dataset request or folder is not usable; the message says why and what to do."""
+
+
+def fault_point(name: str) -> None:
+    """Kill the process here when TESTBED_FAULT asks for it: how crash-safety is tested."""
+    request = os.environ.get(FAULT_ENV)
+    if not request:
+        return
+    point, _, count = request.partition(":")
+    if point != name:
+        return
+    _fault_counts[name] = _fault_counts.get(name, 0) + 1
+    if _fault_counts[name] >= int(count or 1):
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+@dataclasses.dataclass(frozen=True)
+class GenerationRequest:
+    """Everything that decides a dataset's contents (the worker count does not)."""
+
+    env_id: str
+    episodes: int
+    policy: str
+    seed: int
+    max_steps: int | None = None
+    noise: float = 0.0
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    jpeg: bool = False
+
+    def validate(self) -> None:
+        from testbed.policies import POLICIES
+
+        if self.env_id not in gym.registry:
+            known = sorted(k for k in gym.registry if k.startswith("testbed/"))
+            raise DatasetError(f"unknown environment id {self.env_id!r}; known: {', '.join(known)}")
+        if self.policy not in POLICIES:
+            raise DatasetError(
+                f"unknown policy {self.policy!r}; choose one of {', '.join(POLICIES)}"
+            )
+        if not isinstance(self.episodes, int) or self.episodes < 1:
+            raise DatasetError(f"--episodes must be a positive integer, got {self.episodes!r}")
+        if self.max_steps is not None and self.max_steps < 1:
+            raise DatasetError(f"--max-steps must be positive, got {self.max_steps!r}")
+        if not 0.0 <= self.noise <= 1.0:
+            raise DatasetError(f"--noise is a probability in [0, 1], got {self.noise!r}")
+
+    def episode_seed(self, index: int) -> int:
+        return int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+@dataclasses.dataclass(frozen=True)
+class EpisodeSummary:
+    index: int
+    steps: int
+    total_reward: float
+    success: bool | None
+
+
+# ----- one episode, in a worker ---------------------------------------------------------------
+_worker_env: dict[str, gym.Env] = {}
+
+
+def _make_env(request: GenerationRequest) -> gym.Env:
+    import tasks  # noqa: F401  (registers the ids in a fresh worker)
+
+    key = json.dumps(request.to_json(), sort_keys=True)
+    if key not in _worker_env:
+        for env in _worker_env.values():
+            env.close()
+        _worker_env.clear()
+        kwargs = dict(request.env_kwargs)
+        if request.max_steps is not None:
+            kwargs["max_episode_steps"] = request.max_steps
+        _worker_env[key] = gym.make(request.env_id, **kwargs)
+    return _worker_env[key]
+
+
+def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
+    """Scalar ground truth from ``info`` as one array per key (length T + 1)."""
+    keys = [
+        k for k, v in infos[0].items() if np.ndim(v) <= 1 and np.asarray(v).dtype.kind in "biuf"
+    ]
+    return {
+        k: np.asarray([np.asarray(info[k]) for info in infos])
+        for k in keys
+        if all(k in info for info in infos)
+    }
+
+
+def record_episode(
+    request: GenerationRequest, index: int, directory: pathlib.Path
+) -> EpisodeSummary:
+    """Run episode ``index`` and publish it as ``directory/episodes/<index>`` atomically."""
+    from minari.data_collector.episode_buffer import EpisodeBuffer
+    from minari.dataset.minari_storage import MinariStorage
+
+    from testbed.policies import make_policy
+
+    env = _make_env(request)
+    seed = request.episode_seed(index)
+    act = make_policy(request.policy, env, seed)
+    noise_rng = np.random.default_rng([seed, 1])
+    env.action_space.seed(seed)
+    observation, info = env.reset(seed=seed)
+    observations, actions, rewards, terminations, truncations, infos = (
+        [observation],
+        [],
+        [],
+        [],
+        [],
+        [info],
+    )
+    while True:
+        action = act(observation)
+        if request.noise and noise_rng.random() < request.noise:
+            action = env.action_space.sample()
+        observation, reward, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        rewards.append(float(reward))
+        terminations.append(bool(terminated))
+        truncations.append(bool(truncated))
+        infos.append(info)
+        if len(actions) == 1:
+            fault_point("mid-episode")
+        if terminated or truncated:
+            break
+    buffer = EpisodeBuffer(
+        id=0,
+        seed=seed,
+        observations=np.stack(observations),
+        actions=np.stack([np.asarray(a) for a in actions]),
+        rewards=rewards,
+        terminations=terminations,
+        truncations=truncations,
+        infos=_info_arrays(infos),
+    )
+    staging = pathlib.Path(tempfile.mkdtemp(prefix=f"{index:06d}-", dir=directory / "staging"))
+    storage = MinariStorage.new(
+        staging / "shard", env.observation_space, env.action_space, jpeg_encoding=request.jpeg
+    )
+    storage.update_episodes([buffer])
+    fault_point("episode-write")
+    target = _shard_dir(directory, index)
+    if target.exists():  # a previous run finished this episode after all: keep that one
+        shutil.rmtree(staging)
+    else:
+        os.replace(staging / "shard", target)
+        shutil.rmtree(staging)
+    return EpisodeSummary(index, len(rewards), float(sum(rewards)), infos[-1].get("success"))
+
+
+def _shard_dir(directory: pathlib.Path, index: int) -> pathlib.Path:
+    return directory / "episodes" / f"{index:06d}"
+
+
+# ----- the driver -------------------------------------------------------------------------------
+def _atomic_write_text(path: pathlib.Path, text: str) -> None:
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    try:
+        with os.fdopen(handle, "w") as file:
+            file.write(text)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+
+
+def _shard_steps(shard: pathlib.Path) -> int:
+    return int(json.loads((shard / "metadata.json").read_text())["total_steps"])
+
+
+class DatasetWriter:
+    """Publishes finished shards, in index order, into the Minari index and metadata."""
+
+    def __init__(self, directory: pathlib.Path, request: GenerationRequest, base_metadata: dict):
+        self.directory = directory
+        self.request = request
+        self.base_metadata = base_metadata
+        self.published = 0
+        self.steps = 0
+
+    def publish_ready(self) -> int:
+        """Publish every complete shard that extends the published prefix; return the count."""
+        start = self.published
+        while (
+            self.published < self.request.episodes
+            and _shard_dir(self.directory, self.published).is_dir()
+        ):
+            self.steps += _shard_steps(_shard_dir(self.directory, self.published))
+            self.published += 1
+        if self.published != start or start == 0:
+            self._write_index()
+            self._write_metadata()
+        return self.published - start
+
+    def _write_index(self) -> None:
+        handle, temporary = tempfile.mkstemp(
+            dir=self.directory, prefix=".main_data.", suffix=".hdf5"
+        )
+        os.close(handle)
+        try:
+            with h5py.File(temporary, "w", track_order=True) as index:
+                for episode in range(self.published):
+                    relative = _shard_dir(self.directory, episode).relative_to(self.directory)
+                    index[f"episode_{episode}"] = h5py.ExternalLink(
+                        f"{relative.as_posix()}/main_data.hdf5", "/episode_0"
+                    )
+            fault_point("index-write")
+            os.replace(temporary, self.directory / "main_data.hdf5")
+        finally:
+            if os.path.exists(temporary):
+                os.unlink(temporary)
+
+    def _write_metadata(self) -> None:
+        metadata = dict(self.base_metadata, total_episodes=self.published, total_steps=self.steps)
+        text = json.dumps(metadata, default=str)
+        fault_point("metadata-write")
+        _atomic_write_text(self.directory / "metadata.json", text)
+
+
+def _base_metadata(request: GenerationRequest) -> dict:
+    """Minari's own metadata keys for the dataset, plus the testbed's."""
+    import minari
+    from minari.serialization import serialize_space
+
+    import testbed
+
+    env = _make_env(request)
+    spec = env.spec
+    metadata = {
+        "dataset_id": f"testbed/{request.env_id.split('/')[-1].rsplit('-v', 1)[0]}-"
+        f"{request.policy}-v0",
+        "minari_version": minari.__version__,
+        "data_format": "hdf5",
+        "jpeg_encoding": request.jpeg,
+        "observation_space": serialize_space(env.observation_space),
+        "action_space": serialize_space(env.action_space),
+        "algorithm_name": f"testbed {request.policy} policy",
+        "testbed": {
+            "request": request.to_json(),
+            "package_version": testbed.__version__,
+            "renderer": _renderer_string(request),
+            "jpeg_quality": 75 if request.jpeg else None,
+            "env_kwargs": {k: v for k, v in (spec.kwargs if spec else {}).items()},
+        },
+    }
+    if spec is not None:
+        try:
+            metadata["env_spec"] = spec.to_json()
+        except (TypeError, ValueError) as error:  # kwargs JSON cannot hold: no recover_environment
+            metadata["testbed"]["env_spec_error"] = str(error)
+    return metadata
+
+
+def _renderer_string(request: GenerationRequest) -> str:
+    """The GL renderer that drew the observations (a tiny context in the driver to ask)."""
+    if request.env_kwargs.get("obs_mode") != "pixels":
+        return "none (no pixel observations)"
+    from testbed import rendering
+
+    return str(rendering.probe_gl_info())
+
+
+def prepare(
+    directory: pathlib.Path, request: GenerationRequest, *, resume: bool, overwrite: bool
+) -> None:
+    """Check the folder before any work; refuse to touch data the user did not hand over."""
+    if resume and overwrite:
+        raise DatasetError("--resume and --overwrite exclude each other")
+    record = directory / "generation.json"
+    if directory.exists() and any(directory.iterdir()):
+        if resume:
+            if not record.is_file():
+                raise DatasetError(
+                    f"{directory} is not a testbed dataset (no generation.json); cannot resume it"
+                )
+            previous = json.loads(record.read_text())
+            if previous != request.to_json():
+                changed = sorted(
+                    k
+                    for k in set(previous) | set(request.to_json())
+                    if previous.get(k) != request.to_json().get(k)
+                )
+                raise DatasetError(
+                    f"--resume must repeat the original request; {', '.join(changed)} "
+                    f"differ from {record}"
+                )
+        elif overwrite:
+            if not (record.is_file() or (directory / "metadata.json").is_file()):
+                raise DatasetError(f"refusing to overwrite {directory}: it is not a dataset folder")
+            shutil.rmtree(directory)
+        else:
+            raise DatasetError(
+                f"{directory} already exists; pass --resume to continue it or "
+                "--overwrite to replace it"
+            )
+    try:
+        (directory / "episodes").mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(directory / "staging", ignore_errors=True)
+        (directory / "staging").mkdir()
+        if not record.is_file():
+            _atomic_write_text(record, json.dumps(request.to_json(), indent=1))
+    except OSError as error:
+        raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
+
+
+def _worker_init() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _run_job(args) -> EpisodeSummary:
+    request, index, directory = args
+    return record_episode(request, index, directory)
+
+
+def generate(
+    directory,
+    request: GenerationRequest,
+    *,
+    workers: int = 1,
+    resume: bool = False,
+    overwrite: bool = False,
+    progress: Callable[[EpisodeSummary, int], None] | None = None,
+) -> dict:
+    """Generate (or finish) the dataset; return a summary. ``progress(summary, published)``."""
+    directory = pathlib.Path(directory)
+    request.validate()
+    if not isinstance(workers, int) or workers < 1:
+        raise DatasetError(f"--workers must be a positive integer, got {workers!r}")
+    prepare(directory, request, resume=resume, overwrite=overwrite)
+    writer = DatasetWriter(directory, request, _base_metadata(request))
+    writer.publish_ready()  # what a previous run finished is visible at once
+    todo = [i for i in range(request.episodes) if not _shard_dir(directory, i).is_dir()]
+    start = time.perf_counter()
+    frames = 0
+
+    def finished(summary: EpisodeSummary) -> None:
+        nonlocal frames
+        frames += summary.steps + 1
+        writer.publish_ready()
+        if progress:
+            progress(summary, writer.published)
+
+    if workers == 1:
+        for index in todo:
+            finished(record_episode(request, index, directory))
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(
+            workers, mp_context=context, initializer=_worker_init
+        ) as pool:
+            jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
+            for job in concurrent.futures.as_completed(jobs):
+                finished(job.result())
+    if writer.published != request.episodes:
+        raise DatasetError(f"only {writer.published} of {request.episodes} episodes were published")
+    shutil.rmtree(directory / "staging", ignore_errors=True)
+    elapsed = time.perf_counter() - start
+    return {
+        "episodes": writer.published,
+        "steps": writer.steps,
+        "new_frames": frames,
+        "seconds": elapsed,
+        "frames_per_second": frames / elapsed if elapsed else 0.0,
+    }
+
+
+# ----- reading ----------------------------------------------------------------------------------
+def open_dataset(directory):
+    """The dataset as ``minari.MinariDataset``, or a clear error if the folder is not one."""
+    import minari
+
+    directory = pathlib.Path(directory)
+    if not (directory / "metadata.json").is_file():
+        raise DatasetError(f"{directory} is not a dataset: no metadata.json")
+    try:
+        metadata = json.loads((directory / "metadata.json").read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise DatasetError(
+            f"{directory}/metadata.json is unreadable or corrupted: {error}"
+        ) from error
+    for key in ("dataset_id", "minari_version", "total_episodes", "observation_space"):
+        if key not in metadata:
+            raise DatasetError(f"{directory}/metadata.json lacks {key!r}: not a Minari dataset")
+    try:
+        dataset = minari.MinariDataset(directory)
+        if dataset.total_episodes:
+            with h5py.File(directory / "main_data.hdf5", "r") as index:
+                missing = [
+                    f"episode_{i}"
+                    for i in range(dataset.total_episodes)
+                    if f"episode_{i}" not in index
+                    or not (directory / index.get(f"episode_{i}", getlink=True).filename).is_file()
+                ]
+            if missing:
+                raise DatasetError(
+                    f"{directory} index lacks {len(missing)} episode(s), "
+                    f"first {missing[0]}: the dataset is truncated"
+                )
+    except DatasetError:
+        raise
+    except Exception as error:  # h5py, json and Minari raise many kinds
+        raise DatasetError(f"{directory} cannot be read as a Minari dataset: {error}") from error
+    return dataset
+
+
+def summarize(directory) -> dict:
+    """Episodes, steps, bytes, policy, returns and success rate."""
+    dataset = open_dataset(directory)
+    metadata = json.loads((pathlib.Path(directory) / "metadata.json").read_text())
+    returns, successes = [], []
+    for episode in dataset.iterate_episodes():
+        returns.append(float(np.sum(episode.rewards)))
+        if episode.infos and "success" in episode.infos:
+            successes.append(bool(episode.infos["success"][-1]))
+    size = sum(p.stat().st_size for p in pathlib.Path(directory).rglob("*") if p.is_file())
+    request = metadata.get("testbed", {}).get("request", {})
+    return {
+        "episodes": dataset.total_episodes,
+        "steps": dataset.total_steps,
+        "bytes": size,
+        "env_id": request.get("env_id"),
+        "policy": request.get("policy"),
+        "seed": request.get("seed"),
+        "mean_return": float(np.mean(returns)) if returns else None,
+        "success_rate": float(np.mean(successes)) if successes else None,
+        "renderer": metadata.get("testbed", {}).get("renderer"),
+    }

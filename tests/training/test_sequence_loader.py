@@ -1,0 +1,85 @@
+"""The sequence loader aligns (a_{t-1}, o_t), never crosses episodes, pads short ones.
+
+It runs on a synthetic Minari dataset written here, without MuJoCo.
+"""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from minari.data_collector.episode_buffer import EpisodeBuffer
+from minari.dataset.minari_storage import MinariStorage
+
+from training.data import SequenceDataset
+
+LENGTHS = (7, 3, 10)  # steps per episode; the second is shorter than the window
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory):
+    """o_t = 100 * episode + t, a_t = t % 3 (Discrete(3))."""
+    import minari
+
+    directory = tmp_path_factory.mktemp("synthetic")
+    storage = MinariStorage.new(
+        directory,
+        gym.spaces.Box(-1e6, 1e6, (1,), np.float32),
+        gym.spaces.Discrete(3),
+        jpeg_encoding=False,
+    )
+    for episode, steps in enumerate(LENGTHS):
+        t = np.arange(steps + 1, dtype=np.float32)
+        storage.update_episodes(
+            [
+                EpisodeBuffer(
+                    observations=(100 * episode + t)[:, None],
+                    actions=np.arange(steps) % 3,
+                    rewards=[0.0] * steps,
+                    terminations=[False] * (steps - 1) + [True],
+                    truncations=[False] * steps,
+                )
+            ]
+        )
+    storage.update_metadata(
+        {"dataset_id": "testbed/synthetic-v0", "minari_version": minari.__version__}
+    )
+    return directory
+
+
+def test_windows_are_aligned_and_stay_inside_episodes(synthetic, tmp_path):
+    data = SequenceDataset(synthetic, 5, cache_root=tmp_path)
+    # (8 - 5 + 1) + 1 padded + (11 - 5 + 1) windows
+    assert len(data) == 4 + 1 + 7
+    for item in (data[i] for i in range(len(data))):
+        valid = item["mask"].numpy()
+        observations = item["observations"][valid, 0].numpy()
+        episode, start = divmod(int(observations[0]), 100)
+        np.testing.assert_array_equal(
+            observations, 100 * episode + start + np.arange(len(observations))
+        )
+        actions = item["actions"][valid].numpy()
+        for k, t in enumerate(start + np.arange(len(observations))):
+            expected = np.zeros(3, np.float32) if t == 0 else np.eye(3)[(t - 1) % 3]
+            np.testing.assert_array_equal(actions[k], expected)
+
+
+def test_short_episode_is_padded_and_masked(synthetic, tmp_path):
+    data = SequenceDataset(synthetic, 5, cache_root=tmp_path, episodes=[1])
+    assert len(data) == 1
+    item = data[0]
+    assert item["mask"].tolist() == [True] * 4 + [False]
+    assert item["observations"][:4, 0].tolist() == [100, 101, 102, 103]
+    assert item["actions"][0].abs().sum() == 0 and item["observations"][4, 0] == 0
+
+
+def test_cache_is_built_once_and_keyed_by_fingerprint(synthetic, tmp_path):
+    first = SequenceDataset(synthetic, 4, cache_root=tmp_path)
+    built = (first.cache / "observations.npy").stat().st_mtime_ns
+    second = SequenceDataset(synthetic, 2, cache_root=tmp_path)
+    assert second.cache == first.cache
+    assert (second.cache / "observations.npy").stat().st_mtime_ns == built
+    assert [p.name for p in tmp_path.iterdir()] == [first.fingerprint]
+
+
+def test_bad_length_is_refused(synthetic, tmp_path):
+    with pytest.raises(ValueError, match="sequence length must be a positive integer"):
+        SequenceDataset(synthetic, 0, cache_root=tmp_path)

@@ -1,0 +1,174 @@
+"""The sequence loader: random subsequences of a Minari dataset as aligned (a_{t-1}, o_t) pairs.
+
+Minari reads whole episodes, so the first use decodes the dataset once, episode by
+episode, into memory-mapped arrays in a cache folder keyed by the dataset's
+fingerprint; after that a 15-step sample reads 15 frames. The action before the
+first observation of an episode is a zero vector, as in the paper (figure 3).
+Discrete actions become one-hot vectors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import pathlib
+import shutil
+import tempfile
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+
+def dataset_fingerprint(directory) -> str:
+    """A short hash of the dataset's metadata: what it holds, episode and step counts included."""
+    path = pathlib.Path(directory) / "metadata.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{directory} is not a dataset: no metadata.json")
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def action_vector_size(space: gym.Space) -> int:
+    if isinstance(space, gym.spaces.Discrete):
+        return int(space.n)
+    if isinstance(space, gym.spaces.Box):
+        return int(np.prod(space.shape))
+    raise TypeError(f"actions of {space} are not supported: use Discrete or Box")
+
+
+def action_vectors(actions: np.ndarray, space: gym.Space) -> np.ndarray:
+    """(T,) or (T, ...) actions as (T, A) float32 vectors."""
+    if isinstance(space, gym.spaces.Discrete):
+        return np.eye(space.n, dtype=np.float32)[np.asarray(actions, dtype=np.int64) - space.start]
+    return np.asarray(actions, dtype=np.float32).reshape(len(actions), -1)
+
+
+def default_cache_root() -> pathlib.Path:
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return pathlib.Path(base) / "aif-testbed" / "sequences"
+
+
+def _build_cache(directory: pathlib.Path, target: pathlib.Path) -> None:
+    """Decode every episode once into ``target`` (built in a temporary folder, then renamed)."""
+    import minari
+
+    dataset = minari.MinariDataset(directory)
+    observation_space, action_space = dataset.observation_space, dataset.action_space
+    lengths = [
+        int(m["total_steps"]) + 1
+        for m in dataset.storage.get_episode_metadata(range(dataset.total_episodes))
+    ]
+    frames = int(sum(lengths))
+    target.parent.mkdir(parents=True, exist_ok=True)
+    staging = pathlib.Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))
+    try:
+        observations = np.lib.format.open_memmap(
+            staging / "observations.npy",
+            mode="w+",
+            dtype=observation_space.dtype,
+            shape=(frames, *observation_space.shape),
+        )
+        previous_actions = np.lib.format.open_memmap(
+            staging / "previous_actions.npy",
+            mode="w+",
+            dtype=np.float32,
+            shape=(frames, action_vector_size(action_space)),
+        )
+        offset = 0
+        for episode in dataset.iterate_episodes():
+            count = len(episode.actions) + 1
+            observations[offset : offset + count] = episode.observations
+            previous_actions[offset] = 0.0
+            previous_actions[offset + 1 : offset + count] = action_vectors(
+                episode.actions, action_space
+            )
+            offset += count
+        observations.flush()
+        previous_actions.flush()
+        del observations, previous_actions
+        np.save(staging / "episode_lengths.npy", np.asarray(lengths, dtype=np.int64))
+        (staging / "spaces.json").write_text(
+            json.dumps(
+                {
+                    "observation_shape": list(observation_space.shape),
+                    "observation_dtype": str(observation_space.dtype),
+                }
+            )
+        )
+        try:
+            os.replace(staging, target)
+        except OSError:  # another process built the same cache first: use theirs
+            if not (target / "episode_lengths.npy").is_file():
+                raise
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+class SequenceDataset(torch.utils.data.Dataset):
+    """Every window of ``length`` consecutive steps inside one episode, as a torch Dataset.
+
+    Item ``i`` is a dict of ``observations`` (L, *obs_shape) in the stored dtype,
+    ``actions`` (L, A) float32 where ``actions[k]`` is the action taken *before*
+    ``observations[k]`` (zero at an episode start), and ``mask`` (L,) bool. An episode
+    shorter than L gives one window, padded at the end and masked.
+    """
+
+    def __init__(self, directory, length: int, *, cache_root=None, episodes=None):
+        import minari
+
+        if not isinstance(length, int) or length < 1:
+            raise ValueError(f"sequence length must be a positive integer, got {length!r}")
+        self.directory = pathlib.Path(directory)
+        self.length = length
+        self.fingerprint = dataset_fingerprint(self.directory)
+        dataset = minari.MinariDataset(self.directory)
+        self.observation_space = dataset.observation_space
+        self.action_space = dataset.action_space
+        cache = pathlib.Path(cache_root or default_cache_root()) / self.fingerprint
+        if not (cache / "episode_lengths.npy").is_file():
+            _build_cache(self.directory, cache)
+        self.cache = cache
+        self.episode_lengths = np.load(cache / "episode_lengths.npy")
+        self.episode_offsets = np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]])
+        chosen = np.arange(len(self.episode_lengths)) if episodes is None else np.asarray(episodes)
+        if len(chosen) and (chosen.min() < 0 or chosen.max() >= len(self.episode_lengths)):
+            raise ValueError(f"episode indices must be in [0, {len(self.episode_lengths) - 1}]")
+        self.episodes = chosen
+        starts, sizes = [], []
+        for episode in chosen:
+            offset, count = self.episode_offsets[episode], self.episode_lengths[episode]
+            if count >= length:
+                starts.append(offset + np.arange(count - length + 1))
+                sizes.append(np.full(count - length + 1, length))
+            else:
+                starts.append(np.array([offset]))
+                sizes.append(np.array([count]))
+        self._starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
+        self._sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+        self._observations = None
+        self._actions = None
+
+    def _arrays(self):
+        if self._observations is None:  # opened lazily, so DataLoader workers each map their own
+            self._observations = np.load(self.cache / "observations.npy", mmap_mode="r")
+            self._actions = np.load(self.cache / "previous_actions.npy", mmap_mode="r")
+        return self._observations, self._actions
+
+    def __len__(self) -> int:
+        return len(self._starts)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        observations, actions = self._arrays()
+        start, size = int(self._starts[index]), int(self._sizes[index])
+        window_obs = np.zeros((self.length, *observations.shape[1:]), dtype=observations.dtype)
+        window_act = np.zeros((self.length, actions.shape[1]), dtype=np.float32)
+        window_obs[:size] = observations[start : start + size]
+        window_act[:size] = actions[start : start + size]
+        mask = np.zeros(self.length, dtype=bool)
+        mask[:size] = True
+        return {
+            "observations": torch.from_numpy(window_obs),
+            "actions": torch.from_numpy(window_act),
+            "mask": torch.from_numpy(mask),
+        }
