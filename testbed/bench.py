@@ -10,6 +10,7 @@ from __future__ import annotations
 import gc
 import json
 import os
+import pathlib
 import statistics
 import time
 
@@ -67,10 +68,61 @@ def memory_growth(env_id: str, resets: int, **kwargs) -> float:
     return (process.memory_info().rss - before) / 1e6
 
 
+def _bare_rollout_rate(request) -> float:
+    """Frames/s of the same episodes as ``request`` with nothing written: the reference."""
+    from testbed.policies import make_policy
+
+    env = gym.make(request.env_id, **request.env_kwargs)
+    frames, start = 0, time.perf_counter()
+    for index in range(request.episodes):
+        seed = request.episode_seed(index)
+        act = make_policy(request.policy, env, seed)
+        observation, _ = env.reset(seed=seed)
+        frames += 1
+        while True:
+            observation, _, terminated, truncated, _ = env.step(act(observation))
+            frames += 1
+            if terminated or truncated:
+                break
+    env.close()
+    return frames / (time.perf_counter() - start)
+
+
+def generation_rows(env_id: str, episodes: int, repeats: int) -> list[dict]:
+    """Bare rollouts against ``testbed generate`` with 1 and 2 workers, pixel observations."""
+    import tempfile
+
+    from testbed import datasets
+
+    request = datasets.GenerationRequest(env_id, episodes, "switching", 0,
+                                         env_kwargs={"obs_mode": "pixels"})
+    bare, rates = [], {1: [], 2: []}
+    for _ in range(repeats):
+        bare.append(_bare_rollout_rate(request))
+        for workers in rates:
+            with tempfile.TemporaryDirectory() as folder:
+                summary = datasets.generate(pathlib.Path(folder) / "data", request, workers=workers)
+            rates[workers].append(summary["frames_per_second"])
+    renderer = str(rendering.gl_info())
+    rows = [_row(f"{env_id} rollouts, pixels, not written", "frames/s",
+                 bare, renderer=renderer, cpu="one process")]
+    for workers, samples in rates.items():
+        ratio = statistics.median(samples) / statistics.median(bare)
+        rows.append(_row(f"{env_id} generate, pixels, {workers} worker(s)", "frames/s", samples,
+                         renderer=renderer, cpu=f"{workers} process(es)",
+                         ratio_to_bare=round(ratio, 3)))
+    speedup = statistics.median(rates[2]) / statistics.median(rates[1])
+    rows.append(_row(f"{env_id} generate, 2 workers over 1", "x", [speedup], renderer=renderer,
+                     cpu="2 processes"))
+    return rows
+
+
 def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
-        memory_resets: int = 10_000) -> list[dict]:
-    cpu = pin_to_one_core()
+        memory_resets: int = 10_000, dataset_episodes: int = 0) -> list[dict]:
     rows = []
+    for env_id in env_ids if dataset_episodes else []:
+        rows += generation_rows(env_id, dataset_episodes, repeats=min(repeats, 3))
+    cpu = pin_to_one_core()
     reference = gym.make("MountainCar-v0")
     rows.append(_row("gymnasium/MountainCar-v0 state", "steps/s",
                      [_rate(reference, steps, r) for r in range(repeats)],
@@ -97,10 +149,10 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
 
 
 def format_table(rows: list[dict]) -> str:
-    header = f"{'benchmark':<58} {'median':>10} {'unit':<9} {'geoms':>5} {'lights':>6}  renderer"
+    header = f"{'benchmark':<62} {'median':>10} {'unit':<9} {'geoms':>5} {'lights':>6}  renderer"
     lines = [header, "-" * len(header)]
     for row in rows:
-        lines.append(f"{row['name']:<58} {row['median']:>10.1f} {row['unit']:<9} "
+        lines.append(f"{row['name']:<62} {row['median']:>10.1f} {row['unit']:<9} "
                      f"{row.get('geoms', ''):>5} {row.get('lights', ''):>6}  {row['renderer']}")
     return "\n".join(lines)
 

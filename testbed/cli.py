@@ -10,6 +10,7 @@ import argparse
 import json
 import pathlib
 import sys
+import time
 
 import numpy as np
 
@@ -117,7 +118,7 @@ def cmd_bench(args) -> None:
 
     env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v0"])]
     rows = bench.run(env_ids, steps=args.steps, repeats=args.repeats,
-                     memory_resets=args.memory_resets)
+                     memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes)
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
@@ -146,10 +147,18 @@ def cmd_generate(args) -> None:
     request = datasets.GenerationRequest(args.env_id, args.episodes, args.policy, args.seed,
                                          args.max_steps, args.noise, kwargs, args.jpeg)
     bar = _progress_bar(args.episodes, "episodes")
+    started, frames = time.perf_counter(), 0
+
+    def progress(episode, published) -> None:
+        nonlocal frames
+        frames += episode.steps + 1
+        bar.update(1)
+        bar.set_postfix(frames_per_s=f"{frames / (time.perf_counter() - started):.0f}",
+                        published=published)
+
     try:
         summary = datasets.generate(args.out, request, workers=args.workers, resume=args.resume,
-                                    overwrite=args.overwrite,
-                                    progress=lambda episode, published: bar.update(1))
+                                    overwrite=args.overwrite, progress=progress)
     except datasets.DatasetError as error:
         raise CommandError(str(error)) from error
     finally:
@@ -254,6 +263,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--repeats", type=_positive, default=5)
     sub.add_argument("--memory-resets", type=int, default=10_000,
                      help="resets (each with a render) for the memory row; 0 skips it")
+    sub.add_argument("--dataset-episodes", type=int, default=60,
+                     help="pixel episodes for the generate rows (1 and 2 workers); 0 skips them")
     sub.add_argument("--json", action="store_true", help="one JSON object per row")
     sub.set_defaults(run=cmd_bench)
 

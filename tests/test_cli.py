@@ -71,14 +71,15 @@ def test_argument_types_are_checked_before_any_work(argv, capsys):
 
 def test_bench_json_rows_have_name_unit_median(capsys):
     assert main(["bench", "--steps", "50", "--repeats", "2", "--memory-resets", "20",
-                 "--json"]) == 0
+                 "--dataset-episodes", "2", "--json"]) == 0
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     names = [row["name"] for row in rows]
     assert "gymnasium/MountainCar-v0 state" in names
     assert "testbed/MountainCar-v0 pixels 64x64" in names
     assert "testbed/MountainCar-v0 pixels 96x96" in names
+    assert "testbed/MountainCar-v0 generate, pixels, 2 worker(s)" in names
     for row in rows:
         assert {"name", "unit", "median"} <= set(row)
         assert row["median"] > 0 or row["unit"] == "MB"
-    pixel_row = next(row for row in rows if "pixels" in row["name"])
+    pixel_row = next(row for row in rows if row["name"] == "testbed/MountainCar-v0 pixels 64x64")
     assert pixel_row["geoms"] > 0 and pixel_row["lights"] >= 1 and pixel_row["renderer"]
