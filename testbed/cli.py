@@ -158,7 +158,8 @@ def cmd_generate(args) -> None:
 
     try:
         summary = datasets.generate(args.out, request, workers=args.workers, resume=args.resume,
-                                    overwrite=args.overwrite, progress=progress)
+                                    overwrite=args.overwrite, ray_address=args.ray,
+                                    progress=progress)
     except datasets.DatasetError as error:
         raise CommandError(str(error)) from error
     finally:
@@ -280,6 +281,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="probability of replacing the policy's action by a random one")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--workers", type=_positive, default=1, help="local worker processes")
+    sub.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
+                     help="run the episodes on Ray: a cluster address, or a new local instance "
+                          "when no address is given (episodes return to this process, which "
+                          "writes them)")
     sub.add_argument("--out", required=True, help="dataset folder")
     mode = sub.add_mutually_exclusive_group()
     mode.add_argument("--resume", action="store_true", help="finish an interrupted run")

@@ -132,12 +132,9 @@ def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
     }
 
 
-def record_episode(
-    request: GenerationRequest, index: int, directory: pathlib.Path
-) -> EpisodeSummary:
-    """Run episode ``index`` and publish it as ``directory/episodes/<index>`` atomically."""
+def rollout_episode(request: GenerationRequest, index: int):
+    """Run episode ``index``; return its Minari ``EpisodeBuffer`` and a summary."""
     from minari.data_collector.episode_buffer import EpisodeBuffer
-    from minari.dataset.minari_storage import MinariStorage
 
     from testbed.policies import make_policy
 
@@ -147,21 +144,15 @@ def record_episode(
     noise_rng = np.random.default_rng([seed, 1])
     env.action_space.seed(seed)
     observation, info = env.reset(seed=seed)
-    observations, actions, rewards, terminations, truncations, infos = (
-        [observation],
-        [],
-        [],
-        [],
-        [],
-        [info],
-    )
+    observations, infos = [observation], [info]
+    actions, rewards, terminations, truncations = [], [], [], []
     while True:
         action = act(observation)
         if request.noise and noise_rng.random() < request.noise:
             action = env.action_space.sample()
         observation, reward, terminated, truncated, info = env.step(action)
         observations.append(observation)
-        actions.append(action)
+        actions.append(np.asarray(action))
         rewards.append(float(reward))
         terminations.append(bool(terminated))
         truncations.append(bool(truncated))
@@ -170,29 +161,36 @@ def record_episode(
             fault_point("mid-episode")
         if terminated or truncated:
             break
-    buffer = EpisodeBuffer(
-        id=0,
-        seed=seed,
-        observations=np.stack(observations),
-        actions=np.stack([np.asarray(a) for a in actions]),
-        rewards=rewards,
-        terminations=terminations,
-        truncations=truncations,
-        infos=_info_arrays(infos),
-    )
+    buffer = EpisodeBuffer(id=0, seed=seed, observations=np.stack(observations),
+                           actions=np.stack(actions), rewards=rewards, terminations=terminations,
+                           truncations=truncations, infos=_info_arrays(infos))
+    summary = EpisodeSummary(index, len(rewards), float(sum(rewards)), infos[-1].get("success"))
+    return buffer, summary
+
+
+def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool) -> None:
+    """Write one episode as its own Minari storage in staging, then rename it into place."""
+    from minari.dataset.minari_storage import MinariStorage
+
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f"{index:06d}-", dir=directory / "staging"))
-    storage = MinariStorage.new(
-        staging / "shard", env.observation_space, env.action_space, jpeg_encoding=request.jpeg
-    )
-    storage.update_episodes([buffer])
-    fault_point("episode-write")
-    target = _shard_dir(directory, index)
-    if target.exists():  # a previous run finished this episode after all: keep that one
-        shutil.rmtree(staging)
-    else:
-        os.replace(staging / "shard", target)
-        shutil.rmtree(staging)
-    return EpisodeSummary(index, len(rewards), float(sum(rewards)), infos[-1].get("success"))
+    try:
+        storage = MinariStorage.new(staging / "shard", *spaces, jpeg_encoding=jpeg)
+        storage.update_episodes([buffer])
+        fault_point("episode-write")
+        target = _shard_dir(directory, index)
+        if not target.exists():  # else a previous run finished it after all: keep that one
+            os.replace(staging / "shard", target)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def record_episode(request: GenerationRequest, index: int,
+                   directory: pathlib.Path) -> EpisodeSummary:
+    """Run episode ``index`` and publish it as ``directory/episodes/<index>`` atomically."""
+    buffer, summary = rollout_episode(request, index)
+    env = _make_env(request)
+    write_shard(directory, index, buffer, (env.observation_space, env.action_space), request.jpeg)
+    return summary
 
 
 def _shard_dir(directory: pathlib.Path, index: int) -> pathlib.Path:
@@ -352,6 +350,36 @@ def prepare(
         raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
 
 
+RAY_HINT = "pip install 'aif-testbed[ray]'  (or: pip install ray)"
+
+
+def _ray_rollouts(address: str, request: GenerationRequest, indices: list[int]):
+    """Run the episodes as Ray tasks; yield (buffer, summary) as each returns to the driver.
+
+    Episodes come back to the driver, which writes them, so cluster nodes need no shared
+    filesystem. ``address`` is ``"local"`` for a fresh local instance, else a cluster address.
+    """
+    try:
+        import ray
+    except ImportError as error:
+        raise DatasetError(f"--ray needs Ray: {RAY_HINT}") from error
+    started_here = not ray.is_initialized()
+    if started_here:
+        env_vars = {k: os.environ[k] for k in ("MUJOCO_GL", "LP_NUM_THREADS", "PYOPENGL_PLATFORM")
+                    if k in os.environ}
+        ray.init(address=None if address == "local" else address, include_dashboard=False,
+                 log_to_driver=False, runtime_env={"env_vars": env_vars})
+    try:
+        remote = ray.remote(num_cpus=1)(rollout_episode)
+        pending = [remote.remote(request, index) for index in indices]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+    finally:
+        if started_here:
+            ray.shutdown()
+
+
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -368,6 +396,7 @@ def generate(
     workers: int = 1,
     resume: bool = False,
     overwrite: bool = False,
+    ray_address: str | None = None,
     progress: Callable[[EpisodeSummary, int], None] | None = None,
 ) -> dict:
     """Generate (or finish) the dataset; return a summary. ``progress(summary, published)``."""
@@ -389,14 +418,19 @@ def generate(
         if progress:
             progress(summary, writer.published)
 
-    if workers == 1:
+    if ray_address is not None:
+        env = _make_env(request)
+        spaces = (env.observation_space, env.action_space)
+        for buffer, summary in _ray_rollouts(ray_address, request, todo):
+            write_shard(directory, summary.index, buffer, spaces, request.jpeg)
+            finished(summary)
+    elif workers == 1:
         for index in todo:
             finished(record_episode(request, index, directory))
     else:
         context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(
-            workers, mp_context=context, initializer=_worker_init
-        ) as pool:
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
+                                                    initializer=_worker_init) as pool:
             jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
             for job in concurrent.futures.as_completed(jobs):
                 finished(job.result())

@@ -204,3 +204,10 @@ def test_dataset_info_and_render(reference, tmp_path, capsys):
     assert summary["episodes"] == 6 and summary["steps"] <= 150 and summary["policy"] == "switching"
     assert main(["dataset", "render", str(reference), "--out", str(tmp_path / "x.gif")]) == 2
     assert "no image observations" in capsys.readouterr().err
+
+
+def test_ray_on_a_local_instance_gives_the_same_dataset(reference, tmp_path):
+    pytest.importorskip("ray")
+    directory = tmp_path / "ray"
+    datasets.generate(directory, REQUEST, ray_address="local")
+    _assert_same(_contents(directory), _contents(reference))
