@@ -1,0 +1,143 @@
+"""The state-space model, its free-energy loss and the trainer's checkpoints."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+from torch import distributions as D
+
+from training.data import SequenceDataset
+from training.model import Gaussian, ModelConfig, StateSpaceModel, free_energy, kl_divergence
+from training.trainer import CheckpointError, load_model, preset, train
+
+
+def test_analytic_kl_and_log_prob_match_torch_distributions():
+    torch.manual_seed(0)
+    q = Gaussian(torch.randn(5, 3), torch.rand(5, 3) + 0.1)
+    p = Gaussian(torch.randn(5, 3), torch.rand(5, 3) + 0.1)
+    expected = D.kl_divergence(
+        D.Independent(D.Normal(q.mean, q.std), 1), D.Independent(D.Normal(p.mean, p.std), 1)
+    )
+    torch.testing.assert_close(kl_divergence(q, p), expected)
+    value = torch.randn(5, 3)
+    torch.testing.assert_close(q.log_prob(value), D.Normal(q.mean, q.std).log_prob(value).sum(-1))
+    torch.testing.assert_close(q.entropy(), D.Normal(q.mean, q.std).entropy().sum(-1))
+
+
+def _batch(directory, length, tmp_path, count=8):
+    data = SequenceDataset(directory, length, cache_root=tmp_path)
+    items = [data[i] for i in range(count)]
+    return data, {k: torch.stack([item[k] for item in items]) for k in items[0]}
+
+
+@pytest.mark.parametrize("kind", ["vector", "image"])
+def test_gradients_reach_all_three_networks(kind, request, tmp_path):
+    directory = request.getfixturevalue(f"{kind}_dataset")
+    data, batch = _batch(directory, 5, tmp_path)
+    model_config, _ = preset("debug", data.observation_space)
+    model = StateSpaceModel(data.observation_space, data.action_space, model_config)
+    losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"])
+    losses["loss"].backward()
+    parts = {
+        "transition": ["transition_net", "transition_head"],
+        "posterior": ["posterior_net", "posterior_head"] + (["encoder"] if kind == "image" else []),
+        "likelihood": ["decoder"] if kind == "image" else ["likelihood_net", "likelihood_head"],
+    }
+    for name, modules in parts.items():
+        for module in modules:
+            grads = [p.grad for p in getattr(model, module).parameters()]
+            assert grads and all(g is not None and g.abs().sum() > 0 for g in grads), (name, module)
+    assert torch.isfinite(losses["kl"]) and torch.isfinite(losses["nll"])
+
+
+def test_image_observations_of_any_size_are_resized_to_the_decoder_size():
+    space = gym.spaces.Box(0, 255, (96, 96, 3), np.uint8)
+    model = StateSpaceModel(space, gym.spaces.Discrete(3), ModelConfig(state_size=16))
+    observations = torch.randint(0, 255, (2, 3, 96, 96, 3), dtype=torch.uint8)
+    actions = torch.zeros(2, 3, 3)
+    losses = free_energy(model, observations, actions)
+    assert model.decode(torch.zeros(2, 16)).mean.shape == (2, 3, 64, 64)
+    assert torch.isfinite(losses["loss"])
+
+
+def test_wrong_shapes_give_clear_errors():
+    model = StateSpaceModel(gym.spaces.Box(-1, 1, (2,), np.float32), gym.spaces.Discrete(2))
+    with pytest.raises(ValueError, match=r"observations of shape \(3,\) do not match"):
+        model.observe(torch.zeros(1, 4, 3), torch.zeros(1, 4, 2))
+    with pytest.raises(ValueError, match="actions must be"):
+        model.observe(torch.zeros(1, 4, 2), torch.zeros(1, 4, 5))
+    with pytest.raises(TypeError, match="vectors or"):
+        StateSpaceModel(gym.spaces.Box(0, 1, (4, 4), np.float32), gym.spaces.Discrete(2))
+
+
+def test_loss_falls_on_a_tiny_synthetic_dataset_seen_without_info(vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps, train_config.log_every = 300, 50
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    import json
+
+    lines = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert lines[-1]["loss"] < lines[0]["loss"] - 3
+    assert {"kl", "nll", "sequences_per_second"} <= set(lines[-1])
+
+
+def test_resume_is_bit_exact(vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps, train_config.checkpoint_every = 40, 1000
+    train(vector_dataset, tmp_path / "straight", model_config, train_config, cache_root=tmp_path)
+    train_config.steps = 20
+    train(vector_dataset, tmp_path / "split", model_config, train_config, cache_root=tmp_path)
+    train_config.steps = 40
+    train(
+        vector_dataset,
+        tmp_path / "split",
+        model_config,
+        train_config,
+        cache_root=tmp_path,
+        resume=True,
+    )
+    space, actions = (
+        SequenceDataset(vector_dataset, 5, cache_root=tmp_path).observation_space,
+        gym.spaces.Discrete(2),
+    )
+    straight = load_model(tmp_path / "straight", space, actions).state_dict()
+    split = load_model(tmp_path / "split", space, actions).state_dict()
+    for key in straight:
+        assert torch.equal(straight[key], split[key]), key
+    import json
+
+    def losses(run):
+        return [
+            {k: v for k, v in json.loads(line).items() if k in ("step", "loss", "kl", "nll")}
+            for line in (tmp_path / run / "metrics.jsonl").read_text().splitlines()
+        ]
+
+    assert losses("split") == losses("straight")
+
+
+def test_checkpoints_of_other_shapes_or_runs_are_refused(vector_dataset, image_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 5
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    with pytest.raises(CheckpointError, match="already holds a run"):
+        train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    with pytest.raises(CheckpointError, match="other spaces"):
+        image_config, _ = preset("debug", gym.spaces.Box(0, 255, (16, 16, 3), np.uint8))
+        train(
+            image_dataset,
+            tmp_path / "run",
+            image_config,
+            train_config,
+            cache_root=tmp_path,
+            resume=True,
+        )
+    with pytest.raises(CheckpointError, match="trained on observations of shape"):
+        load_model(
+            tmp_path / "run", gym.spaces.Box(-1, 1, (3,), np.float32), gym.spaces.Discrete(2)
+        )
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_model(
+            tmp_path / "bad", gym.spaces.Box(-1, 1, (1,), np.float32), gym.spaces.Discrete(2)
+        )

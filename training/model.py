@@ -1,0 +1,344 @@
+"""The generative state-space model of the paper (section 2.2, eq. 7, figure 3, table A1).
+
+Three networks, each a diagonal Gaussian with a softplus standard deviation and a floor:
+
+- transition ``p_theta(s_t | s_{t-1}, a_{t-1})`` (the prior),
+- posterior ``p_phi(s_t | s_{t-1}, a_{t-1}, o_t)``,
+- likelihood ``p_xi(o_t | s_t)``.
+
+Vector observations get MLPs. Images get table A1's convolutional encoder and decoder
+(3x3 filters, leaky ReLU, nearest-neighbour upsampling). Table A1 as written doubles an
+8x8 base after every decoder convolution, which overshoots 64 or 96 pixels; here images
+are resized to ``image_size`` (64 by default, as world-model work usually does), the
+encoder's convolutions have stride 2, and the decoder upsamples after its first
+``log2(image_size / 8)`` convolutions only (three for 64x64), so it lands exactly on the
+image size. Pixels are scaled to [0, 1]; their likelihood has sigma fixed to 1 as in the
+paper (``learn_pixel_std=True`` learns one sigma per channel instead).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import gymnasium as gym
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from training.data import action_vector_size
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Sizes of the three networks; presets live in :mod:`training.presets`."""
+
+    state_size: int = 4
+    hidden_size: int = 20  # MLP width (transition; posterior and likelihood for vectors)
+    hidden_layers: int = 2
+    min_std: float = 1e-3
+    image_size: int = 64
+    encoder_channels: tuple[int, ...] = (8, 16, 32, 64, 128)
+    decoder_channels: tuple[int, ...] = (128, 64, 32, 16, 8)
+    encoder_hidden: int = 128  # table A1's linear layer after the concat
+    learn_pixel_std: bool = False
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: dict) -> ModelConfig:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - fields
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(sorted(unknown))}")
+        values = dict(data)
+        for key in ("encoder_channels", "decoder_channels"):
+            if key in values:
+                values[key] = tuple(values[key])
+        return cls(**values)
+
+
+@dataclasses.dataclass
+class Gaussian:
+    """A diagonal Gaussian; ``sample`` is reparameterised (eq. 9)."""
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def sample(self) -> torch.Tensor:
+        return self.mean + self.std * torch.randn_like(self.std)
+
+    def log_prob(self, value: torch.Tensor) -> torch.Tensor:
+        """Summed over all but the batch dimension."""
+        variance = self.std**2
+        log_density = -0.5 * (
+            (value - self.mean) ** 2 / variance + torch.log(2 * math.pi * variance)
+        )
+        return log_density.flatten(1).sum(-1)
+
+    def entropy(self) -> torch.Tensor:
+        return (0.5 * torch.log(2 * math.pi * math.e * self.std**2)).flatten(1).sum(-1)
+
+
+def kl_divergence(q: Gaussian, p: Gaussian) -> torch.Tensor:
+    """KL(q || p) of diagonal Gaussians, summed over all but the batch dimension."""
+    ratio = (q.std / p.std) ** 2
+    kl = 0.5 * (ratio + ((q.mean - p.mean) / p.std) ** 2 - 1.0 - torch.log(ratio))
+    return kl.flatten(1).sum(-1)
+
+
+class GaussianHead(nn.Module):
+    """A linear layer to (mean, softplus std + floor)."""
+
+    def __init__(self, inputs: int, outputs: int, min_std: float):
+        super().__init__()
+        self.linear = nn.Linear(inputs, 2 * outputs)
+        self.min_std = min_std
+
+    def forward(self, features: torch.Tensor) -> Gaussian:
+        mean, raw_std = self.linear(features).chunk(2, dim=-1)
+        return Gaussian(mean, F.softplus(raw_std) + self.min_std)
+
+
+def mlp(inputs: int, hidden: int, layers: int) -> nn.Sequential:
+    modules: list[nn.Module] = []
+    for _ in range(layers):
+        modules += [nn.Linear(inputs, hidden), nn.LeakyReLU()]
+        inputs = hidden
+    return nn.Sequential(*modules)
+
+
+class ConvEncoder(nn.Module):
+    """Table A1's posterior convolutions: 3x3, stride 2, leaky ReLU; flattened features."""
+
+    def __init__(self, channels: tuple[int, ...], image_size: int):
+        super().__init__()
+        layers: list[nn.Module] = []
+        previous = 3
+        for width in channels:
+            layers += [nn.Conv2d(previous, width, 3, stride=2, padding=1), nn.LeakyReLU()]
+            previous = width
+        self.net = nn.Sequential(*layers)
+        side = image_size
+        for _ in channels:
+            side = (side + 1) // 2
+        self.features = previous * side * side
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return self.net(images).flatten(1)
+
+
+class ConvDecoder(nn.Module):
+    """Table A1's likelihood: linear to an 8x8 base, 3x3 convolutions with upsampling."""
+
+    def __init__(self, state_size: int, channels: tuple[int, ...], image_size: int):
+        super().__init__()
+        doublings = math.log2(image_size / 8)
+        if doublings != int(doublings) or doublings < 0:
+            raise ValueError(f"image_size must be 8 times a power of two, got {image_size}")
+        self.doublings = int(doublings)
+        if self.doublings > len(channels):
+            raise ValueError(f"{len(channels)} decoder convolutions cannot reach {image_size}px")
+        self.base_channels = channels[0]
+        self.linear = nn.Linear(state_size, channels[0] * 8 * 8)
+        self.convs = nn.ModuleList()
+        previous = channels[0]
+        for width in channels:
+            self.convs.append(nn.Conv2d(previous, width, 3, padding=1))
+            previous = width
+        self.output = nn.Conv2d(previous, 3, 3, padding=1)
+
+    def forward(self, states: torch.Tensor) -> torch.Tensor:
+        x = F.leaky_relu(self.linear(states)).view(-1, self.base_channels, 8, 8)
+        for index, conv in enumerate(self.convs):
+            x = F.leaky_relu(conv(x))
+            if index < self.doublings:
+                x = F.interpolate(x, scale_factor=2, mode="nearest")
+        return self.output(x)
+
+
+class StateSpaceModel(nn.Module):
+    """Transition, posterior and likelihood, shaped from the observation and action spaces."""
+
+    def __init__(
+        self,
+        observation_space: gym.spaces.Box,
+        action_space: gym.Space,
+        config: ModelConfig | None = None,
+    ):
+        super().__init__()
+        self.config = config = config or ModelConfig()
+        if not isinstance(observation_space, gym.spaces.Box):
+            raise TypeError(f"observations must be a Box space, got {observation_space}")
+        self.observation_shape = tuple(observation_space.shape)
+        self.is_image = (
+            len(self.observation_shape) == 3
+            and self.observation_shape[-1] == 3
+            and observation_space.dtype == np.uint8
+        )
+        if not self.is_image and len(self.observation_shape) != 1:
+            raise TypeError(
+                "observations must be vectors or (H, W, 3) uint8 images, got shape "
+                f"{self.observation_shape}"
+            )
+        self.action_size = action_vector_size(action_space)
+        self.action_space = action_space
+        size = config.state_size
+        self.transition_net = mlp(size + self.action_size, config.hidden_size, config.hidden_layers)
+        self.transition_head = GaussianHead(config.hidden_size, size, config.min_std)
+        if self.is_image:
+            self.encoder = ConvEncoder(config.encoder_channels, config.image_size)
+            self.posterior_net = nn.Sequential(
+                nn.Linear(self.encoder.features + size + self.action_size, config.encoder_hidden),
+                nn.LeakyReLU(),
+            )
+            self.posterior_head = GaussianHead(config.encoder_hidden, size, config.min_std)
+            self.decoder = ConvDecoder(size, config.decoder_channels, config.image_size)
+            self.pixel_log_std = nn.Parameter(
+                torch.zeros(3, 1, 1), requires_grad=config.learn_pixel_std
+            )
+        else:
+            observation_size = self.observation_shape[0]
+            self.posterior_net = mlp(
+                size + self.action_size + observation_size, config.hidden_size, config.hidden_layers
+            )
+            self.posterior_head = GaussianHead(config.hidden_size, size, config.min_std)
+            self.likelihood_net = mlp(size, config.hidden_size, config.hidden_layers)
+            self.likelihood_head = GaussianHead(
+                config.hidden_size, observation_size, config.min_std
+            )
+
+    # ----- the three distributions --------------------------------------------------------------
+    def prepare_observations(self, observations: torch.Tensor) -> torch.Tensor:
+        """Raw observations (B, *obs_shape) to the model's inputs (images: B, 3, S, S in [0, 1])."""
+        if tuple(observations.shape[1:]) != self.observation_shape:
+            raise ValueError(
+                f"observations of shape {tuple(observations.shape[1:])} do not match "
+                f"the model's {self.observation_shape}"
+            )
+        if not self.is_image:
+            return observations.float()
+        images = observations.permute(0, 3, 1, 2).float() / 255.0
+        if images.shape[-1] != self.config.image_size or images.shape[-2] != self.config.image_size:
+            images = F.interpolate(images, size=(self.config.image_size,) * 2, mode="area")
+        return images
+
+    def transition(self, state: torch.Tensor, action: torch.Tensor) -> Gaussian:
+        return self.transition_head(self.transition_net(torch.cat([state, action], -1)))
+
+    def posterior(
+        self, state: torch.Tensor, action: torch.Tensor, observation: torch.Tensor
+    ) -> Gaussian:
+        """``observation`` as returned by :meth:`prepare_observations`."""
+        if self.is_image:
+            features = torch.cat([self.encoder(observation), state, action], -1)
+        else:
+            features = torch.cat([state, action, observation], -1)
+        return self.posterior_head(self.posterior_net(features))
+
+    def likelihood(self, state: torch.Tensor) -> Gaussian:
+        if self.is_image:
+            mean = self.decoder(state)
+            return Gaussian(mean, torch.exp(self.pixel_log_std).expand_as(mean))
+        return self.likelihood_head(self.likelihood_net(state))
+
+    def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
+        """The zero state and zero action that precede o_0 (figure 3)."""
+        return (
+            torch.zeros(batch, self.config.state_size, device=device),
+            torch.zeros(batch, self.action_size, device=device),
+        )
+
+    # ----- sequences ------------------------------------------------------------------------------
+    def observe(self, observations: torch.Tensor, actions: torch.Tensor, state=None):
+        """Filter with the posterior. ``observations`` (B, T, *obs), ``actions`` (B, T, A)
+        where ``actions[:, t]`` precedes ``observations[:, t]``.
+
+        Returns a dict of per-step posteriors, priors and samples (each stacked over T).
+        """
+        batch, steps = observations.shape[:2]
+        if actions.shape[:2] != (batch, steps) or actions.shape[-1] != self.action_size:
+            raise ValueError(
+                f"actions must be ({batch}, {steps}, {self.action_size}), "
+                f"got {tuple(actions.shape)}"
+            )
+        state = self.initial_state(batch, observations.device)[0] if state is None else state
+        prepared = self.prepare_observations(observations.flatten(0, 1)).unflatten(
+            0, (batch, steps)
+        )
+        posteriors, priors, samples = [], [], []
+        for t in range(steps):
+            prior = self.transition(state, actions[:, t])
+            posterior = self.posterior(state, actions[:, t], prepared[:, t])
+            state = posterior.sample()
+            priors.append(prior)
+            posteriors.append(posterior)
+            samples.append(state)
+        return {
+            "posteriors": posteriors,
+            "priors": priors,
+            "states": torch.stack(samples, 1),
+            "targets": prepared,
+        }
+
+    def imagine(self, state: torch.Tensor, actions: torch.Tensor) -> dict:
+        """Roll the transition forward from ``state`` (B, S) under ``actions`` (B, K, A)."""
+        means, stds, samples = [], [], []
+        for t in range(actions.shape[1]):
+            prior = self.transition(state, actions[:, t])
+            state = prior.sample()
+            means.append(prior.mean)
+            stds.append(prior.std)
+            samples.append(state)
+        return {
+            "states": torch.stack(samples, 1),
+            "means": torch.stack(means, 1),
+            "stds": torch.stack(stds, 1),
+        }
+
+    def decode(self, states: torch.Tensor) -> Gaussian:
+        """Likelihood of any (..., S) batch of states; mean and std keep the leading shape."""
+        lead = states.shape[:-1]
+        distribution = self.likelihood(states.reshape(-1, states.shape[-1]))
+        return Gaussian(
+            distribution.mean.reshape(*lead, *distribution.mean.shape[1:]),
+            distribution.std.reshape(*lead, *distribution.std.shape[1:]),
+        )
+
+
+@dataclasses.dataclass
+class LossOptions:
+    """Beyond the paper, all off by default: free nats (KL below this many nats is not
+    penalised) and a KL weight (beta)."""
+
+    free_nats: float = 0.0
+    kl_weight: float = 1.0
+
+
+def free_energy(
+    model: StateSpaceModel,
+    observations: torch.Tensor,
+    actions: torch.Tensor,
+    mask: torch.Tensor | None = None,
+    options: LossOptions | None = None,
+) -> dict:
+    """Eq. 8: sum over t of KL(posterior || prior) - log p(o_t | s_t), one sample, batch mean.
+
+    Returns ``loss`` and its two terms, ``kl`` and ``nll``, each per sequence (batch mean).
+    """
+    options = options or LossOptions()
+    rollout = model.observe(observations, actions)
+    batch, steps = observations.shape[:2]
+    mask = torch.ones(batch, steps, device=observations.device) if mask is None else mask.float()
+    kls, nlls = [], []
+    for t in range(steps):
+        kl = kl_divergence(rollout["posteriors"][t], rollout["priors"][t])
+        if options.free_nats:
+            kl = torch.clamp(kl, min=options.free_nats)
+        kls.append(kl)
+        nlls.append(-model.likelihood(rollout["states"][:, t]).log_prob(rollout["targets"][:, t]))
+    kl = (torch.stack(kls, 1) * mask).sum(1).mean()
+    nll = (torch.stack(nlls, 1) * mask).sum(1).mean()
+    return {"loss": options.kl_weight * kl + nll, "kl": kl, "nll": nll}

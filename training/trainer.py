@@ -1,0 +1,333 @@
+"""Train the state-space model by free energy (eq. 8), resumable bit-exactly on CPU.
+
+A run folder holds ``checkpoint.pt`` (model, optimiser and RNG states, configs, dataset
+fingerprint and spaces; written to a temporary file and renamed), ``metrics.jsonl`` (one
+line per logged step) and ``config.json``. Batches are drawn with a checkpointed torch
+generator and the reparameterisation noise from the checkpointed global RNG, so stopping
+and resuming gives the same weights as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import pathlib
+import tempfile
+import time
+from collections.abc import Callable
+
+import gymnasium as gym
+import torch
+
+from training.data import SequenceDataset
+from training.model import LossOptions, ModelConfig, StateSpaceModel, free_energy
+
+CHECKPOINT = "checkpoint.pt"
+METRICS = "metrics.jsonl"
+FORMAT_VERSION = 1
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used here; the message says why."""
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    batch_size: int = 32
+    sequence_length: int = 100
+    learning_rate: float = 1e-4
+    steps: int = 10_000
+    minutes: float | None = None  # stop after this long (checkpointed), whatever ``steps`` says
+    seed: int = 0
+    log_every: int = 50
+    checkpoint_every: int = 500
+    free_nats: float = 0.0
+    kl_weight: float = 1.0
+
+    def to_json(self) -> dict:
+        return dataclasses.asdict(self)
+
+
+# ----- presets ------------------------------------------------------------------------------------
+def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainConfig]:
+    """``paper`` (ARCHITECTURE.md's table), ``cpu`` (smaller, for pixels on 2 cores), ``debug``.
+
+    For pixels ``paper`` is GPU-scale: one racing step (32 x 15 frames, forward and backward)
+    takes 6 to 9 s on two CPU cores.
+    """
+    image = len(observation_space.shape) == 3
+    if name == "paper":
+        if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15
+            return (
+                ModelConfig(state_size=16, hidden_size=128, hidden_layers=1),
+                TrainConfig(batch_size=32, sequence_length=15),
+            )
+        return ModelConfig(state_size=4, hidden_size=20, hidden_layers=2), TrainConfig()
+    if name == "cpu":
+        if image:
+            return (
+                ModelConfig(
+                    state_size=16,
+                    hidden_size=128,
+                    hidden_layers=1,
+                    encoder_channels=(8, 16, 32, 64, 64),
+                    decoder_channels=(64, 32, 16, 8),
+                ),
+                TrainConfig(batch_size=16, sequence_length=15, learning_rate=3e-4),
+            )
+        return (
+            ModelConfig(state_size=4, hidden_size=20, hidden_layers=2),
+            TrainConfig(learning_rate=1e-3),
+        )
+    if name == "debug":
+        if image:
+            return (
+                ModelConfig(
+                    state_size=4,
+                    hidden_size=16,
+                    hidden_layers=1,
+                    image_size=16,
+                    encoder_channels=(4, 8),
+                    decoder_channels=(8, 4),
+                    encoder_hidden=16,
+                ),
+                TrainConfig(
+                    batch_size=4,
+                    sequence_length=5,
+                    steps=20,
+                    log_every=5,
+                    checkpoint_every=10,
+                    learning_rate=1e-3,
+                ),
+            )
+        return (
+            ModelConfig(state_size=4, hidden_size=16, hidden_layers=1),
+            TrainConfig(
+                batch_size=8,
+                sequence_length=10,
+                steps=50,
+                log_every=10,
+                checkpoint_every=20,
+                learning_rate=1e-3,
+            ),
+        )
+    raise ValueError(f"unknown preset {name!r}; choose paper, cpu or debug")
+
+
+PRESETS = ("paper", "cpu", "debug")
+
+
+# ----- checkpoints --------------------------------------------------------------------------------
+def _space_signature(dataset: SequenceDataset) -> dict:
+    return {
+        "observation_shape": list(dataset.observation_space.shape),
+        "observation_dtype": str(dataset.observation_space.dtype),
+        "action_space": repr(dataset.action_space),
+    }
+
+
+def save_checkpoint(path: pathlib.Path, payload: dict) -> None:
+    """Write to a temporary file beside ``path``, then rename: a kill leaves the old one."""
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    os.close(handle)
+    try:
+        torch.save(payload, temporary)
+        os.replace(temporary, path)
+    finally:
+        if os.path.exists(temporary):
+            os.unlink(temporary)
+
+
+def load_checkpoint(path) -> dict:
+    """Load tensors and plain data only (``weights_only=True``): no code from the file runs."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # pickle, zip and torch errors for truncated or foreign files
+        raise CheckpointError(f"{path} is not a readable checkpoint: {error}") from error
+    if not isinstance(payload, dict) or payload.get("format_version") != FORMAT_VERSION:
+        found = payload.get("format_version") if isinstance(payload, dict) else None
+        raise CheckpointError(
+            f"{path} has checkpoint format {found!r}; this version reads {FORMAT_VERSION}"
+        )
+    return payload
+
+
+def model_from_checkpoint(
+    payload: dict, observation_space: gym.Space, action_space: gym.Space
+) -> StateSpaceModel:
+    model = StateSpaceModel(
+        observation_space, action_space, ModelConfig.from_json(json.loads(payload["model_config"]))
+    )
+    model.load_state_dict(payload["model"])
+    return model
+
+
+def load_model(run_dir, observation_space: gym.Space, action_space: gym.Space) -> StateSpaceModel:
+    """The trained model of a run folder, checked against the spaces it will be used with."""
+    payload = load_checkpoint(pathlib.Path(run_dir) / CHECKPOINT)
+    signature = json.loads(payload["spaces"])
+    if signature["observation_shape"] != list(observation_space.shape):
+        raise CheckpointError(
+            f"checkpoint was trained on observations of shape "
+            f"{signature['observation_shape']}, not {list(observation_space.shape)}"
+        )
+    if signature["action_space"] != repr(action_space):
+        raise CheckpointError(
+            f"checkpoint was trained with actions {signature['action_space']}, not {action_space!r}"
+        )
+    return model_from_checkpoint(payload, observation_space, action_space).eval()
+
+
+# ----- the loop -------------------------------------------------------------------------------------
+def _batch(dataset: SequenceDataset, indices: torch.Tensor, device) -> dict[str, torch.Tensor]:
+    items = [dataset[int(i)] for i in indices]
+    return {key: torch.stack([item[key] for item in items]).to(device) for key in items[0]}
+
+
+def train(
+    data_dir,
+    run_dir,
+    model_config: ModelConfig,
+    train_config: TrainConfig,
+    *,
+    resume: bool = False,
+    cache_root=None,
+    device: str | None = None,
+    logger: Callable[[int, dict], None] | None = None,
+    progress: bool = False,
+) -> dict:
+    """Train (or continue) a model on the dataset in ``data_dir``; return the last metrics."""
+    run_dir = pathlib.Path(run_dir)
+    dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root)
+    if len(dataset) == 0:
+        raise ValueError(f"{data_dir} holds no sequences of length {train_config.sequence_length}")
+    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    checkpoint_path = run_dir / CHECKPOINT
+    if checkpoint_path.exists() and not resume:
+        raise CheckpointError(
+            f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
+        )
+    run_dir.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(train_config.seed)
+    model = StateSpaceModel(dataset.observation_space, dataset.action_space, model_config)
+    model.to(device)
+    optimiser = torch.optim.Adam(
+        [p for p in model.parameters() if p.requires_grad], lr=train_config.learning_rate
+    )
+    sampler = torch.Generator().manual_seed(train_config.seed)
+    step = 0
+    signature = json.dumps(_space_signature(dataset), sort_keys=True)
+    if resume and checkpoint_path.exists():
+        payload = load_checkpoint(checkpoint_path)
+        if payload["spaces"] != signature:
+            raise CheckpointError(
+                f"{checkpoint_path} was trained on other spaces: {payload['spaces']} vs {signature}"
+            )
+        if payload["dataset_fingerprint"] != dataset.fingerprint:
+            raise CheckpointError(
+                f"{checkpoint_path} was trained on dataset "
+                f"{payload['dataset_fingerprint']}, not {dataset.fingerprint}"
+            )
+        if payload["model_config"] != json.dumps(model_config.to_json(), sort_keys=True):
+            raise CheckpointError(
+                "--resume must use the model configuration of the run "
+                f"(saved: {payload['model_config']})"
+            )
+        model.load_state_dict(payload["model"])
+        optimiser.load_state_dict(payload["optimiser"])
+        sampler.set_state(payload["sampler_rng"])
+        torch.set_rng_state(payload["torch_rng"])
+        step = int(payload["step"])
+        _truncate_metrics(run_dir / METRICS, step)
+    (run_dir / "config.json").write_text(
+        json.dumps(
+            {
+                "model": model_config.to_json(),
+                "train": train_config.to_json(),
+                "data": str(pathlib.Path(data_dir).resolve()),
+                "dataset_fingerprint": dataset.fingerprint,
+            },
+            indent=1,
+        )
+    )
+    options = LossOptions(train_config.free_nats, train_config.kl_weight)
+
+    def checkpoint() -> None:
+        save_checkpoint(
+            checkpoint_path,
+            {
+                "format_version": FORMAT_VERSION,
+                "step": step,
+                "model": model.state_dict(),
+                "optimiser": optimiser.state_dict(),
+                "sampler_rng": sampler.get_state(),
+                "torch_rng": torch.get_rng_state(),
+                "model_config": json.dumps(model_config.to_json(), sort_keys=True),
+                "train_config": json.dumps(train_config.to_json(), sort_keys=True),
+                "dataset_fingerprint": dataset.fingerprint,
+                "spaces": signature,
+            },
+        )
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=train_config.steps, initial=step, unit="step", dynamic_ncols=True)
+    started = time.perf_counter()
+    deadline = started + 60 * train_config.minutes if train_config.minutes else None
+    window_start, window_steps, last = time.perf_counter(), 0, {}
+    model.train()
+    while step < train_config.steps and (deadline is None or time.perf_counter() < deadline):
+        indices = torch.randint(len(dataset), (train_config.batch_size,), generator=sampler)
+        batch = _batch(dataset, indices, device)
+        losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"], options)
+        optimiser.zero_grad(set_to_none=True)
+        losses["loss"].backward()
+        optimiser.step()
+        step += 1
+        window_steps += 1
+        if step % train_config.log_every == 0 or step == train_config.steps:
+            elapsed = time.perf_counter() - window_start
+            last = {
+                "step": step,
+                "loss": losses["loss"].item(),
+                "kl": losses["kl"].item(),
+                "nll": losses["nll"].item(),
+                "sequences_per_second": window_steps * train_config.batch_size / elapsed,
+                "seconds": time.perf_counter() - started,
+            }
+            with open(run_dir / METRICS, "a") as file:
+                file.write(json.dumps(last) + "\n")
+            if logger:
+                logger(step, last)
+            if bar:
+                bar.set_postfix(
+                    loss=f"{last['loss']:.2f}",
+                    kl=f"{last['kl']:.2f}",
+                    nll=f"{last['nll']:.2f}",
+                    seq_s=f"{last['sequences_per_second']:.0f}",
+                )
+            window_start, window_steps = time.perf_counter(), 0
+        if bar:
+            bar.update(1)
+        if step % train_config.checkpoint_every == 0:
+            checkpoint()
+    checkpoint()
+    if bar:
+        bar.close()
+    return {"step": step, **last}
+
+
+def _truncate_metrics(path: pathlib.Path, step: int) -> None:
+    """Drop lines logged after the checkpoint: the resumed run logs them again."""
+    if not path.exists():
+        return
+    kept = [
+        line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step
+    ]
+    path.write_text("".join(line + "\n" for line in kept))
