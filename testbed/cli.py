@@ -210,6 +210,56 @@ def cmd_dataset_render(args) -> None:
     print(f"wrote {out.resolve()} ({len(frames)} frames)")
 
 
+def _dataset_env_id(directory) -> str | None:
+    path = pathlib.Path(directory) / "metadata.json"
+    if not path.is_file():
+        raise CommandError(f"{directory} is not a dataset: no metadata.json "
+                           "(make one with testbed generate)")
+    try:
+        return json.loads(path.read_text()).get("testbed", {}).get("request", {}).get("env_id")
+    except json.JSONDecodeError as error:
+        raise CommandError(f"{path} is corrupted: {error}") from error
+
+
+def cmd_train(args) -> None:
+    import tasks  # noqa: F401  (registers the ids)
+    from training import trainer
+
+    env_id = _check_env_id(args.env_id)
+    recorded = _dataset_env_id(args.data)
+    if recorded is not None and recorded != env_id:
+        raise CommandError(f"{args.data} was recorded from {recorded}, not {env_id}")
+    import minari
+
+    space = minari.MinariDataset(args.data).observation_space
+    model_config, train_config = trainer.preset(args.preset, space)
+    if args.steps:
+        train_config.steps = args.steps
+    if args.minutes:
+        train_config.minutes = args.minutes
+        if not args.steps:
+            train_config.steps = 10**9
+    train_config.seed = args.seed
+    try:
+        result = trainer.train(args.data, args.out, model_config, train_config,
+                               resume=args.resume, progress=True)
+    except (trainer.CheckpointError, ValueError) as error:
+        raise CommandError(str(error)) from error
+    print(f"trained {result['step']} steps: loss {result.get('loss', float('nan')):.3f} "
+          f"(KL {result.get('kl', float('nan')):.3f}, NLL {result.get('nll', float('nan')):.3f}); "
+          f"run in {pathlib.Path(args.out).resolve()}")
+
+
+def cmd_evaluate_model(args) -> None:
+    from training import evaluation, trainer
+
+    try:
+        result = evaluation.evaluate(args.run_dir, args.data, max_episodes=args.max_episodes)
+    except (trainer.CheckpointError, ValueError) as error:
+        raise CommandError(str(error)) from error
+    print(json.dumps(result, indent=None if args.json else 1))
+
+
 def cmd_demo(args) -> None:
     """The main job; later issues grow it into generate, train, plan and act."""
     import tasks  # noqa: F401  (registers the ids)
@@ -308,6 +358,28 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--out", required=True)
     sub.add_argument("--fps", type=float, default=30.0)
     sub.set_defaults(run=cmd_dataset_render)
+
+    from training import PRESETS
+
+    sub = commands.add_parser("train", help="train the state-space model on a dataset",
+                              epilog="example: testbed train testbed/MountainCar-v0 "
+                                     "--data data/mc --out runs/mc --preset paper --minutes 10")
+    sub.add_argument("env_id")
+    sub.add_argument("--data", required=True, help="dataset folder (testbed generate)")
+    sub.add_argument("--out", required=True, help="run folder")
+    sub.add_argument("--preset", choices=PRESETS, default="paper")
+    sub.add_argument("--steps", type=_positive, help="optimiser steps (default: the preset's)")
+    sub.add_argument("--minutes", type=float, help="stop after this many minutes")
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--resume", action="store_true", help="continue the run in --out")
+    sub.set_defaults(run=cmd_train)
+
+    sub = commands.add_parser("evaluate-model", help="reconstruction, open-loop error, probes")
+    sub.add_argument("run_dir", metavar="RUN")
+    sub.add_argument("--data", required=True)
+    sub.add_argument("--max-episodes", type=_positive)
+    sub.add_argument("--json", action="store_true", help="one line")
+    sub.set_defaults(run=cmd_evaluate_model)
 
     sub = commands.add_parser("demo", help="the main job: an expert mountain-car episode on video")
     sub.add_argument("--out", default="runs/demo", help="output folder")

@@ -83,3 +83,25 @@ def test_bench_json_rows_have_name_unit_median(capsys):
         assert row["median"] > 0 or row["unit"] == "MB"
     pixel_row = next(row for row in rows if row["name"] == "testbed/MountainCar-v0 pixels 64x64")
     assert pixel_row["geoms"] > 0 and pixel_row["lights"] >= 1 and pixel_row["renderer"]
+
+
+def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "6", "--max-steps", "40",
+                 "--obs-mode", "state", "--out", str(data)]) == 0
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 0
+    assert (run / "checkpoint.pt").is_file() and (run / "metrics.jsonl").is_file()
+    capsys.readouterr()
+    assert main(["evaluate-model", str(run), "--data", str(data), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert set(result["probe_r2"]["ridge"]) == {"position", "velocity"}
+    assert result["open_loop_mse"]["1"] is not None
+    assert set(result["baseline_mse"]["30"]) == {"hold_last_filtered", "constant_velocity"}
+    # a dataset of another task, and a second run into the same folder, are refused
+    assert main(["train", "testbed/MountainCarContinuous-v0", "--data", str(data), "--out",
+                 str(tmp_path / "other"), "--preset", "debug"]) == 2
+    assert "was recorded from testbed/MountainCar-v0" in capsys.readouterr().err
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 2
+    assert "--resume" in capsys.readouterr().err

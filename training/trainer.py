@@ -115,9 +115,6 @@ def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainC
     raise ValueError(f"unknown preset {name!r}; choose paper, cpu or debug")
 
 
-PRESETS = ("paper", "cpu", "debug")
-
-
 # ----- checkpoints --------------------------------------------------------------------------------
 def _space_signature(dataset: SequenceDataset) -> dict:
     return {
@@ -182,7 +179,7 @@ def load_model(run_dir, observation_space: gym.Space, action_space: gym.Space) -
     return model_from_checkpoint(payload, observation_space, action_space).eval()
 
 
-# ----- the loop -------------------------------------------------------------------------------------
+# ----- the loop --------------------------------------------------------------------------
 def _batch(dataset: SequenceDataset, indices: torch.Tensor, device) -> dict[str, torch.Tensor]:
     items = [dataset[int(i)] for i in indices]
     return {key: torch.stack([item[key] for item in items]).to(device) for key in items[0]}
@@ -277,7 +274,8 @@ def train(
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=train_config.steps, initial=step, unit="step", dynamic_ncols=True)
+        bar = tqdm(total=train_config.steps, initial=step, unit="step", dynamic_ncols=True,
+                   disable=None)  # off when stderr is not a terminal
     started = time.perf_counter()
     deadline = started + 60 * train_config.minutes if train_config.minutes else None
     window_start, window_steps, last = time.perf_counter(), 0, {}
