@@ -117,9 +117,52 @@ def generation_rows(env_id: str, episodes: int, repeats: int) -> list[dict]:
     return rows
 
 
-def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
-        memory_resets: int = 10_000, dataset_episodes: int = 0) -> list[dict]:
+def training_rows(env_id: str, presets=("paper", "cpu", "debug"), steps: int = 5) -> list[dict]:
+    """Training sequences/s per preset, on small state and pixel datasets of ``env_id``.
+
+    Part of the command-line layer: it composes datasets and training, importing the
+    latter lazily.
+    """
+    import tempfile
+
+    import minari
+
+    from testbed import datasets
+    from training import trainer
+
     rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for mode in ("state", "pixels"):
+            data = pathlib.Path(folder) / mode
+            datasets.generate(data, datasets.GenerationRequest(
+                env_id, 4, "switching", 0, env_kwargs={"obs_mode": mode}))
+            space = minari.MinariDataset(data).observation_space
+            for name in presets:
+                model_config, train_config = trainer.preset(name, space)
+                train_config.steps = 1 if (name == "paper" and mode == "pixels") else steps
+                train_config.log_every = train_config.steps
+                result = trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}",
+                                       model_config, train_config,
+                                       cache_root=pathlib.Path(folder) / "cache")
+                rows.append(_row(f"{env_id} train {mode}, preset {name} "
+                                 f"({train_config.batch_size}x{train_config.sequence_length})",
+                                 "sequences/s", [result["sequences_per_second"]],
+                                 renderer="n/a", cpu=f"torch threads {torch_threads()}"))
+    return rows
+
+
+def torch_threads() -> int:
+    import torch
+
+    return torch.get_num_threads()
+
+
+def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
+        memory_resets: int = 10_000, dataset_episodes: int = 0,
+        training: bool = False) -> list[dict]:
+    rows = []
+    for env_id in env_ids if training else []:
+        rows += training_rows(env_id)
     for env_id in env_ids if dataset_episodes else []:
         rows += generation_rows(env_id, dataset_episodes, repeats=min(repeats, 3))
     cpu = pin_to_one_core()

@@ -118,7 +118,8 @@ def cmd_bench(args) -> None:
 
     env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v0"])]
     rows = bench.run(env_ids, steps=args.steps, repeats=args.repeats,
-                     memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes)
+                     memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes,
+                     training=args.training)
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
@@ -240,6 +241,10 @@ def cmd_train(args) -> None:
         if not args.steps:
             train_config.steps = 10**9
     train_config.seed = args.seed
+    for name in ("learning_rate", "batch_size", "sequence_length"):
+        if getattr(args, name) is not None:
+            setattr(train_config, name, getattr(args, name))
+    train_config.snapshot_every = args.snapshot_every
     try:
         result = trainer.train(args.data, args.out, model_config, train_config,
                                resume=args.resume, progress=True)
@@ -316,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="resets (each with a render) for the memory row; 0 skips it")
     sub.add_argument("--dataset-episodes", type=int, default=60,
                      help="pixel episodes for the generate rows (1 and 2 workers); 0 skips them")
+    sub.add_argument("--training", action="store_true",
+                     help="also time training steps per preset (sequences/s)")
     sub.add_argument("--json", action="store_true", help="one JSON object per row")
     sub.set_defaults(run=cmd_bench)
 
@@ -371,11 +378,16 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--steps", type=_positive, help="optimiser steps (default: the preset's)")
     sub.add_argument("--minutes", type=float, help="stop after this many minutes")
     sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
+    sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
+    sub.add_argument("--sequence-length", type=_positive, help="override the preset's length")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
+    sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
+                     help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")
     sub.set_defaults(run=cmd_train)
 
     sub = commands.add_parser("evaluate-model", help="reconstruction, open-loop error, probes")
-    sub.add_argument("run_dir", metavar="RUN")
+    sub.add_argument("run_dir", metavar="RUN", help="run folder, or one snapshot .pt file")
     sub.add_argument("--data", required=True)
     sub.add_argument("--max-episodes", type=_positive)
     sub.add_argument("--json", action="store_true", help="one line")

@@ -160,4 +160,5 @@ def _open_loop(model, observations, targets, actions, samples, errors, baselines
                 candidates = {"hold_last_filtered": last[-1],
                               "constant_velocity": last[-1] + velocity * horizon}
             for name, guess in candidates.items():
-                baselines[horizon].setdefault(name, []).append(float(((guess - truth[k]) ** 2).mean()))
+                error = float(((guess - truth[k]) ** 2).mean())
+                baselines[horizon].setdefault(name, []).append(error)

@@ -13,6 +13,7 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
 import tempfile
 import time
 from collections.abc import Callable
@@ -42,6 +43,7 @@ class TrainConfig:
     seed: int = 0
     log_every: int = 50
     checkpoint_every: int = 500
+    snapshot_every: int = 0  # also keep snapshots/step-N.pt every N steps (0: off), for curves
     free_nats: float = 0.0
     kl_weight: float = 1.0
 
@@ -51,10 +53,13 @@ class TrainConfig:
 
 # ----- presets ------------------------------------------------------------------------------------
 def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainConfig]:
-    """``paper`` (ARCHITECTURE.md's table), ``cpu`` (smaller, for pixels on 2 cores), ``debug``.
+    """``paper`` (ARCHITECTURE.md's table), ``cpu`` (for 2 CPU cores), ``debug`` (for tests).
 
     For pixels ``paper`` is GPU-scale: one racing step (32 x 15 frames, forward and backward)
-    takes 6 to 9 s on two CPU cores.
+    takes 6 to 9 s on two CPU cores; ``cpu`` narrows the convolutions and halves the batch.
+    For vectors ``cpu`` is the paper's model with Adam at 3e-3 instead of 1e-4: in 10 minutes
+    (about 6,500 steps) 1e-4 leaves the unobserved velocity half learned (MLP probe R^2
+    0.45 to 0.75), 3e-3 learns it (0.95).
     """
     image = len(observation_space.shape) == 3
     if name == "paper":
@@ -78,7 +83,7 @@ def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainC
             )
         return (
             ModelConfig(state_size=4, hidden_size=20, hidden_layers=2),
-            TrainConfig(learning_rate=1e-3),
+            TrainConfig(learning_rate=3e-3),  # 10 CPU minutes learn the unobserved velocity
         )
     if name == "debug":
         if image:
@@ -163,9 +168,11 @@ def model_from_checkpoint(
     return model
 
 
-def load_model(run_dir, observation_space: gym.Space, action_space: gym.Space) -> StateSpaceModel:
-    """The trained model of a run folder, checked against the spaces it will be used with."""
-    payload = load_checkpoint(pathlib.Path(run_dir) / CHECKPOINT)
+def load_model(run, observation_space: gym.Space, action_space: gym.Space) -> StateSpaceModel:
+    """The trained model of a run folder (or one checkpoint file), checked against the spaces
+    it will be used with."""
+    run = pathlib.Path(run)
+    payload = load_checkpoint(run / CHECKPOINT if run.is_dir() else run)
     signature = json.loads(payload["spaces"])
     if signature["observation_shape"] != list(observation_space.shape):
         raise CheckpointError(
@@ -315,6 +322,10 @@ def train(
             bar.update(1)
         if step % train_config.checkpoint_every == 0:
             checkpoint()
+        if train_config.snapshot_every and step % train_config.snapshot_every == 0:
+            (run_dir / "snapshots").mkdir(exist_ok=True)
+            checkpoint()
+            shutil.copyfile(checkpoint_path, run_dir / "snapshots" / f"step-{step:08d}.pt")
     checkpoint()
     if bar:
         bar.close()
