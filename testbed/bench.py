@@ -165,29 +165,34 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
         rows += training_rows(env_id)
     for env_id in env_ids if dataset_episodes else []:
         rows += generation_rows(env_id, dataset_episodes, repeats=min(repeats, 3))
+    original = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cpu = pin_to_one_core()
-    reference = gym.make("MountainCar-v0")
-    rows.append(_row("gymnasium/MountainCar-v0 state", "steps/s",
-                     [_rate(reference, steps, r) for r in range(repeats)],
-                     geoms=0, lights=0, renderer="none (no rendering)", cpu=cpu))
-    reference.close()
-    for env_id in env_ids:
-        env = gym.make(env_id, obs_mode="state")
-        rows.append(_row(f"{env_id} state", "steps/s",
-                         [_rate(env, steps, r) for r in range(repeats)], **_scene(env),
-                         renderer="none (no rendering)", cpu=cpu))
-        env.close()
-        for size in sizes:
-            env = gym.make(env_id, obs_mode="pixels", image_size=size)
-            env.reset(seed=0)  # creates the observation camera outside the timed loop
-            samples = [_rate(env, steps, r) for r in range(repeats)]
-            rows.append(_row(f"{env_id} pixels {size}x{size}", "frames/s", samples,
-                             **_scene(env), renderer=str(rendering.gl_info()), cpu=cpu))
+    try:
+        reference = gym.make("MountainCar-v0")
+        rows.append(_row("gymnasium/MountainCar-v0 state", "steps/s",
+                         [_rate(reference, steps, r) for r in range(repeats)],
+                         geoms=0, lights=0, renderer="none (no rendering)", cpu=cpu))
+        reference.close()
+        for env_id in env_ids:
+            env = gym.make(env_id, obs_mode="state")
+            rows.append(_row(f"{env_id} state", "steps/s",
+                             [_rate(env, steps, r) for r in range(repeats)], **_scene(env),
+                             renderer="none (no rendering)", cpu=cpu))
             env.close()
-        if memory_resets:
-            growth = memory_growth(env_id, memory_resets, obs_mode="state")
-            rows.append(_row(f"{env_id} memory growth, {memory_resets} resets+renders", "MB",
-                             [growth], renderer=str(rendering.gl_info()), cpu=cpu))
+            for size in sizes:
+                env = gym.make(env_id, obs_mode="pixels", image_size=size)
+                env.reset(seed=0)  # creates the observation camera outside the timed loop
+                samples = [_rate(env, steps, r) for r in range(repeats)]
+                rows.append(_row(f"{env_id} pixels {size}x{size}", "frames/s", samples,
+                                 **_scene(env), renderer=str(rendering.gl_info()), cpu=cpu))
+                env.close()
+            if memory_resets:
+                growth = memory_growth(env_id, memory_resets, obs_mode="state")
+                rows.append(_row(f"{env_id} memory growth, {memory_resets} resets+renders", "MB",
+                                 [growth], renderer=str(rendering.gl_info()), cpu=cpu))
+    finally:  # the caller keeps its cores (a pinned pytest process slows torch 20-fold)
+        if original is not None:
+            os.sched_setaffinity(0, original)
     return rows
 
 

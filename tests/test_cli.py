@@ -105,3 +105,12 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 2
     assert "--resume" in capsys.readouterr().err
+
+
+def test_bench_gives_the_process_its_cores_back():
+    import os
+
+    before = os.sched_getaffinity(0)
+    assert main(["bench", "--steps", "10", "--repeats", "1", "--memory-resets", "0",
+                 "--dataset-episodes", "0", "--json"]) == 0
+    assert os.sched_getaffinity(0) == before
