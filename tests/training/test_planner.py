@@ -1,0 +1,103 @@
+"""The expected-free-energy tree search (eq. 10) on a hand-made linear-Gaussian model."""
+
+import math
+import types
+
+import pytest
+import torch
+
+from training.model import Gaussian
+from training.planner import Planner, PlannerConfig, discrete_policies
+
+
+class LinearGaussian:
+    """s' = s + a_0 - a_1 + N(0, 0.1^2);  o = s + N(0, 0.2^2). Counts transition calls."""
+
+    is_image = False
+    config = types.SimpleNamespace(state_size=1)
+
+    def __init__(self):
+        self.transition_calls = 0
+
+    def transition(self, state, action):
+        self.transition_calls += 1
+        return Gaussian(state + action[:, :1] - action[:, 1:2], torch.full_like(state, 0.1))
+
+    def likelihood(self, state):
+        return Gaussian(state, torch.full_like(state, 0.2))
+
+
+PREFERENCE = Gaussian(torch.tensor([2.0]), torch.tensor([1.0]))
+
+
+def _closed_form_local_g(direction: float, steps: int, rho: float) -> float:
+    total = 0.0
+    for k in range(1, steps + 1):
+        mean, variance = direction * k, 0.01 * k
+        risk = 0.5 * (variance + (mean - 2.0) ** 2 - 1.0 - math.log(variance))
+        ambiguity = 0.5 * math.log(2 * math.pi * math.e * (variance + 0.04))
+        total += risk + ambiguity / rho
+    return total
+
+
+def test_estimate_matches_the_closed_form_within_monte_carlo_error():
+    torch.manual_seed(0)
+    config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(20_000, 1)
+    )
+    for index, direction in enumerate((1.0, -1.0)):
+        expected = _closed_form_local_g(direction, 4, 0.5)
+        assert float(plan.G[index]) == pytest.approx(expected, rel=0.01)
+    assert plan.action_index == 0  # moving towards the preferred state at +2
+
+
+@pytest.mark.parametrize(("policies", "samples"), [(2, 100), (3, 7)])
+def test_one_decision_calls_the_transition_k_times_d_times(policies, samples):
+    model = LinearGaussian()
+    config = PlannerConfig(horizon=5, depth=3, samples=samples)
+    plan = Planner(model, discrete_policies(policies), PREFERENCE, config).plan(
+        torch.zeros(samples, 1)
+    )
+    assert model.transition_calls == 5 * 3
+    assert [len(level["G"]) for level in plan.levels] == [policies, policies**2, policies**3]
+    assert plan.levels[0]["risk"].shape == (policies, 5)
+
+
+def test_children_are_weighted_by_softmax_of_minus_gamma_g():
+    torch.manual_seed(1)
+    config = PlannerConfig(horizon=3, depth=2, samples=50, gamma=0.7)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(50, 1)
+    )
+    first, second = plan.levels
+    children = second["G"].reshape(2, 2)
+    weights = torch.softmax(-0.7 * children, dim=1)
+    torch.testing.assert_close(first["G"], first["local"] + (weights * children).sum(1))
+    torch.testing.assert_close(plan.G, first["G"])
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        ({"horizon": 0}, "horizon"),
+        ({"depth": 0}, "depth"),
+        ({"samples": 0}, "samples"),
+        ({"rho": 0.0}, "rho"),
+        ({"rho": -1.0}, "rho"),
+        ({"selection": "max"}, "selection"),
+    ],
+)
+def test_invalid_settings_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, PlannerConfig(**change))
+
+
+def test_a_preference_of_the_wrong_size_is_refused():
+    with pytest.raises(ValueError, match="the preference must have 1 state dimensions"):
+        Planner(
+            LinearGaussian(),
+            discrete_policies(2),
+            Gaussian(torch.zeros(3), torch.ones(3)),
+            PlannerConfig(),
+        )

@@ -1,0 +1,219 @@
+"""Expected free energy by tree search over repeated-action policies (paper eq. 10, figure 4).
+
+From a belief of N state samples, every base policy (one action repeated K steps) is
+imagined with the transition model; at each imagined step
+
+- risk is KL(Normal(sample mean, sample variance) || preferred-state Gaussian),
+- ambiguity is (1/rho) times the entropy of Normal(mean, variance) of the sampled
+  observations (or, as an option, the likelihood's expected entropy; for images the
+  spread of the decoded means with a variance floor of 1e-4).
+
+The recursion goes D levels deep: a branch's G is its own K-step sum plus its children's
+G weighted by softmax(-gamma G). All branches of one depth advance together, one batched
+transition call per imagined step, so a decision costs K x D transition calls whatever
+the numbers of policies and samples.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import torch
+
+from training.model import Gaussian, kl_divergence
+
+LOG_2PI_E = math.log(2 * math.pi * math.e)
+
+
+@dataclasses.dataclass
+class PlannerConfig:
+    horizon: int = 30  # K, steps each policy is repeated
+    depth: int = 3  # D, levels of the tree
+    samples: int = 100  # N, belief samples per branch
+    rho: float = 0.1  # trades risk against ambiguity (eq. 10)
+    gamma: float = 1.0  # precision of the softmax over policies (the paper gives none)
+    ambiguity: str = "sample"  # "sample" (the paper's) or "expected" (likelihood entropy)
+    selection: str = "argmin"  # "argmin" (the paper's) or "sample" from softmax(-gamma G)
+    pixel_variance_floor: float = 1e-4
+    state_variance_floor: float = 1e-6
+
+    def validate(self) -> None:
+        for name in ("horizon", "depth", "samples"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or value < 1:
+                raise ValueError(
+                    f"{name} ({name[0].upper()}) must be an integer >= 1, got {value!r}"
+                )
+        if not (self.rho > 0 and math.isfinite(self.rho)):
+            raise ValueError(f"rho must be a finite number > 0, got {self.rho!r}")
+        if not (self.gamma >= 0 and math.isfinite(self.gamma)):
+            raise ValueError(f"gamma must be a finite number >= 0, got {self.gamma!r}")
+        if self.ambiguity not in ("sample", "expected"):
+            raise ValueError(f"ambiguity must be 'sample' or 'expected', got {self.ambiguity!r}")
+        if self.selection not in ("argmin", "sample"):
+            raise ValueError(f"selection must be 'argmin' or 'sample', got {self.selection!r}")
+
+
+@dataclasses.dataclass
+class Plan:
+    """Everything one decision computed, for acting, logs, plots and tests.
+
+    ``levels[d]`` describes the P^(d+1) branches of depth d+1, in order (branch b's
+    children are b*P .. b*P+P-1): ``risk`` and ``ambiguity`` (branches, K) per step,
+    ``local`` (branches,) their K-step sum, ``G`` (branches,) including the weighted
+    children, and ``observation_means`` (branches, K, *obs) for pictures.
+    """
+
+    G: torch.Tensor  # (P,) for the root policies
+    action_index: int
+    levels: list[dict]
+
+
+def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
+    """Mean and (population) variance over dim 1; (B, N, ...) -> (B, ...)."""
+    mean = samples.mean(1)
+    variance = samples.var(1, unbiased=False) + floor
+    return Gaussian(mean, variance.sqrt())
+
+
+def _gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
+    return (0.5 * LOG_2PI_E + torch.log(std)).flatten(1).sum(-1)
+
+
+class Planner:
+    """Eq. 10 over a model with ``transition``, ``likelihood`` and ``is_image``."""
+
+    def __init__(
+        self,
+        model,
+        policies: torch.Tensor,
+        preference: Gaussian,
+        config: PlannerConfig | None = None,
+        generator: torch.Generator | None = None,
+    ):
+        self.config = config = config or PlannerConfig()
+        config.validate()
+        if policies.ndim != 2 or len(policies) < 1:
+            raise ValueError(
+                f"policies must be a (P, action_size) tensor, got {tuple(policies.shape)}"
+            )
+        state_size = (
+            model.config.state_size if hasattr(model, "config") else preference.mean.shape[-1]
+        )
+        if preference.mean.shape != (state_size,) or preference.std.shape != (state_size,):
+            raise ValueError(
+                f"the preference must have {state_size} state dimensions, got mean "
+                f"{tuple(preference.mean.shape)} and std {tuple(preference.std.shape)}"
+            )
+        self.model = model
+        self.policies = policies.float()
+        self.preference = preference
+        self.generator = generator
+
+    @torch.no_grad()
+    def plan(self, belief: torch.Tensor) -> Plan:
+        """``belief`` (N, S) samples of the current state."""
+        config, model = self.config, self.model
+        policies = self.policies
+        count = len(policies)
+        if belief.ndim != 2:
+            raise ValueError(f"belief must be (N, state_size) samples, got {tuple(belief.shape)}")
+        if len(belief) != config.samples:
+            index = torch.randint(len(belief), (config.samples,), generator=self.generator)
+            belief = belief[index]
+        states = belief[None]  # (branches, N, S)
+        levels = []
+        for _ in range(config.depth):
+            states = states.repeat_interleave(count, 0)  # each branch gets P children
+            actions = policies.repeat(len(states) // count, 1)  # (branches, A)
+            branches = len(states)
+            flat_actions = actions.repeat_interleave(config.samples, 0)
+            risks, ambiguities, observation_means = [], [], []
+            flat = states.reshape(branches * config.samples, -1)
+            for _ in range(config.horizon):
+                flat = model.transition(flat, flat_actions).sample()
+                samples = flat.reshape(branches, config.samples, -1)
+                state_stats = _sample_statistics(samples, config.state_variance_floor)
+                preference = Gaussian(
+                    self.preference.mean.expand_as(state_stats.mean),
+                    self.preference.std.expand_as(state_stats.std),
+                )
+                risks.append(kl_divergence(state_stats, preference))
+                ambiguity, mean = self._ambiguity(flat, branches)
+                ambiguities.append(ambiguity / config.rho)
+                observation_means.append(mean)
+            states = flat.reshape(branches, config.samples, -1)
+            risk, ambiguity = torch.stack(risks, 1), torch.stack(ambiguities, 1)
+            levels.append(
+                {
+                    "risk": risk,
+                    "ambiguity": ambiguity,
+                    "local": (risk + ambiguity).sum(1),
+                    "observation_means": torch.stack(observation_means, 1),
+                    "actions": actions,
+                }
+            )
+        # bottom-up: a branch's G adds its children's G weighted by softmax(-gamma G)
+        below = None
+        for level in reversed(levels):
+            total = level["local"].clone()
+            if below is not None:
+                children = below.reshape(-1, count)
+                weights = torch.softmax(-config.gamma * children, dim=1)
+                total = total + (weights * children).sum(1)
+            level["G"] = total
+            below = total
+        root = levels[0]["G"]
+        if config.selection == "argmin":
+            choice = int(torch.argmin(root))
+        else:
+            probabilities = torch.softmax(-config.gamma * root, 0)
+            choice = int(torch.multinomial(probabilities, 1, generator=self.generator))
+        return Plan(root, choice, levels)
+
+    def _ambiguity(self, flat_states: torch.Tensor, branches: int):
+        """Per-branch ambiguity (before 1/rho) and the mean predicted observation."""
+        config, model = self.config, self.model
+        likelihood = model.likelihood(flat_states)
+        shape = (branches, config.samples, *likelihood.mean.shape[1:])
+        means = likelihood.mean.reshape(shape)
+        if config.ambiguity == "expected":
+            entropy = _gaussian_entropy(likelihood.std).reshape(branches, config.samples)
+            return entropy.mean(1), means.mean(1)
+        if getattr(model, "is_image", False):
+            spread = _sample_statistics(means, config.pixel_variance_floor)
+        else:
+            observed = Gaussian(likelihood.mean, likelihood.std).sample().reshape(shape)
+            spread = _sample_statistics(observed, 1e-12)
+        return _gaussian_entropy(spread.std), means.mean(1)
+
+
+def discrete_policies(action_size: int) -> torch.Tensor:
+    """One base policy per discrete action, as the one-hot actions the model was trained on."""
+    return torch.eye(action_size)
+
+
+def explain(plan: Plan, labels: list[str]) -> str:
+    """The table of every leaf policy's risk, ambiguity and G (figures 6 and 7 in numbers)."""
+    depth = len(plan.levels)
+    count = len(labels)
+    rows = [f"{'policy':<{6 * depth + 4}} {'risk':>10} {'ambiguity':>10} {'G':>10}"]
+    leaves = plan.levels[-1]["G"].shape[0]
+    for leaf in range(leaves):
+        path, risk, ambiguity = [], 0.0, 0.0
+        for level in range(depth):
+            index = leaf // count ** (depth - 1 - level)
+            path.append(labels[index % count])
+            risk += float(plan.levels[level]["risk"][index].sum())
+            ambiguity += float(plan.levels[level]["ambiguity"][index].sum())
+        rows.append(
+            f"{'-'.join(path):<{6 * depth + 4}} {risk:>10.2f} {ambiguity:>10.2f} "
+            f"{risk + ambiguity:>10.2f}"
+        )
+    rows.append(
+        "root G: "
+        + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))
+        + f"; chosen: {labels[plan.action_index]}"
+    )
+    return "\n".join(rows)
