@@ -265,6 +265,111 @@ def cmd_evaluate_model(args) -> None:
     print(json.dumps(result, indent=None if args.json else 1))
 
 
+def _run_env_kwargs(run_dir) -> dict:
+    """The observation settings the model was trained with, from its dataset's metadata."""
+    config = pathlib.Path(run_dir) / "config.json"
+    if not config.is_file():
+        raise CommandError(f"{run_dir} is not a training run (no config.json); "
+                           "make one with testbed train")
+    data = pathlib.Path(json.loads(config.read_text())["data"])
+    try:
+        request = json.loads((data / "metadata.json").read_text())["testbed"]["request"]
+    except (OSError, KeyError, json.JSONDecodeError) as error:
+        raise CommandError(f"cannot read the training dataset {data} of {run_dir}: "
+                           f"{error}") from error
+    return dict(request.get("env_kwargs", {}))
+
+
+def cmd_run(args) -> None:
+    import gymnasium as gym
+    import torch
+
+    import tasks
+    from training import agent as agents
+    from training import planner as planning
+    from training.trainer import CheckpointError, load_model
+
+    env_id = _check_env_id(args.env_id)
+    config = planning.PlannerConfig(horizon=args.K, depth=args.D, samples=args.N, rho=args.rho,
+                                    gamma=args.gamma)
+    try:
+        config.validate()
+    except ValueError as error:
+        raise CommandError(str(error)) from error
+    env_kwargs = _run_env_kwargs(args.model)
+    env = gym.make(env_id, **env_kwargs)
+    torch.manual_seed(args.seed)
+    try:
+        model = load_model(args.model, env.observation_space, env.action_space)
+    except CheckpointError as error:
+        raise CommandError(str(error)) from error
+    state_size = model.config.state_size
+    if args.preference:
+        try:
+            preference = agents.load_preference(args.preference, state_size)
+        except ValueError as error:
+            raise CommandError(str(error)) from error
+    else:
+        observation, info = env.reset(seed=args.seed + 10_000)
+        observations, actions = [observation], []
+        while True:
+            action = tasks.expert_action(env)
+            observation, _, terminated, truncated, info = env.step(action)
+            observations.append(observation)
+            actions.append(action)
+            if terminated or truncated:
+                break
+        if not info.get("success", terminated):
+            raise CommandError("the demonstration did not reach the goal; pass --preference")
+        preference = agents.preference_from_demonstration(
+            model, np.stack(observations), np.stack(actions), kind=args.preference_kind)
+        path = pathlib.Path(args.model) / "preference.json"
+        agents.save_preference(path, preference, env_id=env_id, kind=args.preference_kind,
+                               demonstration_steps=len(actions))
+        print(f"preference from a {len(actions)}-step demonstration: {path}")
+    agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
+                                        seed=args.seed)
+    bar = _progress_bar(args.episodes, "episodes")
+    results = []
+    for episode in range(args.episodes):
+        observation, _ = env.reset(seed=args.seed + episode)
+        agent.reset()
+        total, steps = 0.0, 0
+        while True:
+            action = agent.act(observation)
+            if args.explain and episode == 0 and steps == 0:
+                labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
+                          for a in agent.env_actions]
+                bar.clear()
+                print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")
+                print(planning.explain(agent.last_plan, labels))
+            observation, reward, terminated, truncated, info = env.step(action)
+            total += float(reward)
+            steps += 1
+            if terminated or truncated:
+                break
+        results.append({"episode": episode, "return": total, "steps": steps,
+                        "success": bool(info.get("success", terminated))})
+        bar.update(1)
+        bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
+    bar.close()
+    summary = {"env_id": env_id, "episodes": args.episodes,
+               "success_rate": float(np.mean([r["success"] for r in results])),
+               "mean_return": float(np.mean([r["return"] for r in results])),
+               "mean_steps": float(np.mean([r["steps"] for r in results])),
+               "planner": dataclasses_asdict(config), "seed": args.seed, "results": results}
+    out = pathlib.Path(args.summary or pathlib.Path(args.model) / "run-summary.json")
+    out.write_text(json.dumps(summary, indent=1))
+    print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
+          f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
+
+
+def dataclasses_asdict(value) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(value)
+
+
 def cmd_demo(args) -> None:
     """The main job; later issues grow it into generate, train, plan and act."""
     import tasks  # noqa: F401  (registers the ids)
@@ -392,6 +497,31 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--max-episodes", type=_positive)
     sub.add_argument("--json", action="store_true", help="one line")
     sub.set_defaults(run=cmd_evaluate_model)
+
+    sub = commands.add_parser(
+        "run", help="act by active inference with a trained model",
+        epilog="example: testbed run testbed/MountainCar-v0 --model runs/mc --from-expert "
+               "--episodes 100 --explain")
+    sub.add_argument("env_id")
+    sub.add_argument("--model", required=True, help="run folder of testbed train")
+    source = sub.add_mutually_exclusive_group()
+    source.add_argument("--preference", help="a preference JSON file")
+    source.add_argument("--from-expert", action="store_true",
+                        help="build the preference from a demonstration (the default)")
+    sub.add_argument("--preference-kind", choices=("end", "first", "spread"), default="end",
+                     help="posterior at the demonstration's end (mountain car), first frame "
+                          "(racing), or its spread (warehouse)")
+    sub.add_argument("--episodes", type=_positive, default=10)
+    sub.add_argument("--K", type=int, default=30, help="steps each policy repeats")
+    sub.add_argument("--D", type=int, default=3, help="tree depth")
+    sub.add_argument("--N", type=int, default=100, help="belief samples")
+    sub.add_argument("--rho", type=float, default=0.1)
+    sub.add_argument("--gamma", type=float, default=1.0)
+    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--explain", action="store_true",
+                     help="print every policy's risk, ambiguity and G at the first decision")
+    sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
+    sub.set_defaults(run=cmd_run)
 
     sub = commands.add_parser("demo", help="the main job: an expert mountain-car episode on video")
     sub.add_argument("--out", default="runs/demo", help="output folder")

@@ -114,3 +114,21 @@ def test_bench_gives_the_process_its_cores_back():
     assert main(["bench", "--steps", "10", "--repeats", "1", "--memory-resets", "0",
                  "--dataset-episodes", "0", "--json"]) == 0
     assert os.sched_getaffinity(0) == before
+
+
+def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, capsys):
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "4", "--max-steps", "30",
+                 "--obs-mode", "state", "--out", str(data)]) == 0
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 0
+    capsys.readouterr()
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+                 "--K", "3", "--D", "2", "--N", "8", "--explain"]) == 0
+    output = capsys.readouterr().out
+    assert "root G:" in output and "0-1" in output and "success rate" in output
+    summary = json.loads((run / "run-summary.json").read_text())
+    assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0
+    assert (run / "preference.json").is_file()
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--rho", "0"]) == 2
+    assert "rho must be" in capsys.readouterr().err

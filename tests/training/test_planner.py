@@ -101,3 +101,20 @@ def test_a_preference_of_the_wrong_size_is_refused():
             Gaussian(torch.zeros(3), torch.ones(3)),
             PlannerConfig(),
         )
+
+
+def test_agent_acts_from_observations_alone():
+    import gymnasium as gym
+    import numpy as np
+
+    from training.agent import ActiveInferenceAgent
+    from training.model import StateSpaceModel
+
+    space = gym.spaces.Box(-2, 2, (1,), np.float32)
+    model = StateSpaceModel(space, gym.spaces.Discrete(2))
+    agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(4), torch.ones(4)),
+                                 gym.spaces.Discrete(2), PlannerConfig(horizon=2, depth=2,
+                                                                       samples=5))
+    actions = {agent.act(np.array([x], np.float32)) for x in np.linspace(-1, 1, 5)}
+    assert actions <= {0, 1}
+    assert agent.last_plan.G.shape == (2,)

@@ -1,0 +1,116 @@
+"""The acting agent: filter with the posterior, plan by expected free energy, act, repeat.
+
+It sees observations and the actions it took, never ``info``. Preferred states are
+built through the posterior from a demonstration and saved as a small JSON file.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import tempfile
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from training.data import action_vectors
+from training.model import Gaussian, StateSpaceModel
+from training.planner import Plan, Planner, PlannerConfig, discrete_policies
+
+
+def policies_for(action_space: gym.Space) -> tuple[torch.Tensor, list]:
+    """Base policies (as model action vectors) and the env actions they stand for."""
+    if isinstance(action_space, gym.spaces.Discrete):
+        actions = [action_space.start + i for i in range(action_space.n)]
+        return discrete_policies(action_space.n), actions
+    if isinstance(action_space, gym.spaces.Box) and action_space.shape == (1,):
+        actions = [action_space.low.astype(np.float32), action_space.high.astype(np.float32)]
+        return torch.tensor(np.stack(actions)), actions
+    raise ValueError(f"no base policies for {action_space}: pass them explicitly")
+
+
+@torch.no_grad()
+def posterior_states(model: StateSpaceModel, observations: np.ndarray,
+                     actions: np.ndarray) -> torch.Tensor:
+    """Posterior means along one episode: ``observations`` (T+1, ...), ``actions`` (T, ...)."""
+    previous = np.zeros((len(observations), model.action_size), np.float32)
+    if len(actions):
+        previous[1:] = action_vectors(np.asarray(actions), model.action_space)
+    rollout = model.observe(torch.as_tensor(np.asarray(observations))[None],
+                            torch.as_tensor(previous)[None])
+    return torch.stack([p.mean[0] for p in rollout["posteriors"]])
+
+
+def preference_from_demonstration(model, observations, actions, kind: str = "end",
+                                  std: float = 1.0) -> Gaussian:
+    """``end``: Normal(posterior at the last frame, std) (mountain car); ``first``: of the first
+    frame (racing); ``spread``: mean and std of the posterior along the demonstration."""
+    states = posterior_states(model, observations, actions)
+    if kind == "end":
+        return Gaussian(states[-1], torch.full_like(states[-1], std))
+    if kind == "first":
+        return Gaussian(states[0], torch.full_like(states[0], std))
+    if kind == "spread":
+        return Gaussian(states.mean(0), states.std(0).clamp_min(1e-3))
+    raise ValueError(f"preference kind must be end, first or spread, got {kind!r}")
+
+
+def save_preference(path, preference: Gaussian, **provenance) -> None:
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps({"mean": preference.mean.tolist(), "std": preference.std.tolist(),
+                       **provenance}, indent=1)
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(handle, "w") as file:
+        file.write(text)
+    os.replace(temporary, path)
+
+
+def load_preference(path, state_size: int) -> Gaussian:
+    try:
+        data = json.loads(pathlib.Path(path).read_text())
+        mean, std = torch.tensor(data["mean"]), torch.tensor(data["std"])
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise ValueError(f"{path} is not a preference file: {error}") from error
+    if mean.shape != (state_size,) or std.shape != (state_size,) or bool((std <= 0).any()):
+        raise ValueError(f"{path} holds a preference of {tuple(mean.shape)} states; the model "
+                         f"has {state_size} (and every std must be > 0)")
+    return Gaussian(mean, std)
+
+
+class ActiveInferenceAgent:
+    """Keeps a belief of N samples; each step updates it with the posterior and replans."""
+
+    def __init__(self, model: StateSpaceModel, preference: Gaussian, action_space: gym.Space,
+                 config: PlannerConfig | None = None, seed: int = 0):
+        self.model = model.eval()
+        self.config = config or PlannerConfig()
+        self.policy_vectors, self.env_actions = policies_for(action_space)
+        self.generator = torch.Generator().manual_seed(seed)
+        self.planner = Planner(model, self.policy_vectors, preference, self.config,
+                               generator=self.generator)
+        self.seed = seed
+        self.reset()
+
+    def reset(self) -> None:
+        self.belief = None
+        self.previous_action = torch.zeros(1, self.model.action_size)
+        self.last_plan: Plan | None = None
+
+    @torch.no_grad()
+    def act(self, observation):
+        """The env action for ``observation``, which followed the agent's previous action."""
+        samples = self.config.samples
+        if self.belief is None:
+            self.belief = torch.zeros(samples, self.model.config.state_size)
+        prepared = self.model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])
+        posterior = self.model.posterior(self.belief, self.previous_action.expand(samples, -1),
+                                         prepared.expand(samples, *prepared.shape[1:]))
+        self.belief = posterior.mean + posterior.std * torch.randn(
+            posterior.std.shape, generator=self.generator)
+        self.last_plan = self.planner.plan(self.belief)
+        choice = self.last_plan.action_index
+        self.previous_action = self.policy_vectors[choice][None]
+        return self.env_actions[choice]
