@@ -34,6 +34,14 @@ _register("testbed/MountainCarRandomVelocity-v0", "tasks.mountain_car:MountainCa
           initial_velocity_range=RANDOM_VELOCITY_RANGE)
 _register("testbed/MountainCarContinuous-v0", "tasks.mountain_car:MountainCarEnv",
           "Mountain car with a continuous throttle in [-1, 1]", 200, continuous=True)
+_register("testbed/Racing-v0", "tasks.racing:RacingEnv",
+          "Top-down racing on a new random closed track each reset; steer, gas, brake", 1000)
+_register("testbed/RacingDiscrete-v0", "tasks.racing:RacingEnv",
+          "Racing with the paper's three actions: forward, left, right", 1000,
+          action_set="paper")
+_register("testbed/RacingDiscrete5-v0", "tasks.racing:RacingEnv",
+          "Racing with CarRacing's five actions: nothing, left, right, gas, brake", 1000,
+          action_set="carracing")
 
 
 def expert_action(env: gymnasium.Env):

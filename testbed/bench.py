@@ -151,6 +151,37 @@ def training_rows(env_id: str, presets=("paper", "cpu", "debug"), steps: int = 5
     return rows
 
 
+def racing_rows(env_id: str, steps: int, repeats: int, cpu: str) -> list[dict]:
+    """Resets with a new track, and 96x96 step+render against Gymnasium's CarRacing-v3
+    measured in the same process (which renders its 96x96 state every step)."""
+    env = gym.make(env_id, obs_mode="pixels", image_size=96)
+    env.reset(seed=0)
+    reset_ms = []
+    for repeat in range(repeats):
+        start = time.perf_counter()
+        for seed in range(20):
+            env.reset(seed=1000 * repeat + seed)
+        reset_ms.append((time.perf_counter() - start) / 20 * 1e3)
+    ours = [_rate(env, steps, r) for r in range(repeats)]
+    scene, renderer = _scene(env), str(rendering.gl_info())
+    env.close()
+    rows = [_row(f"{env_id} reset with a new track", "ms", reset_ms, **scene, renderer=renderer,
+                 cpu=cpu)]
+    try:
+        reference = gym.make("CarRacing-v3")
+    except gym.error.DependencyNotInstalled as error:
+        return rows + [{"name": "gymnasium/CarRacing-v3 (not installed)", "unit": "steps/s",
+                        "median": float("nan"), "renderer": str(error).splitlines()[0]}]
+    theirs = [_rate(reference, max(steps // 4, 100), r) for r in range(repeats)]
+    reference.close()
+    rows.append(_row("gymnasium/CarRacing-v3 pixels 96x96 (reference)", "steps/s", theirs,
+                     renderer="pygame (software)", cpu=cpu))
+    ratio = statistics.median(ours) / statistics.median(theirs)
+    rows.append(_row(f"{env_id} pixels 96x96 over CarRacing-v3", "x", [ratio], **scene,
+                     renderer=renderer, cpu=cpu))
+    return rows
+
+
 def torch_threads() -> int:
     import torch
 
@@ -186,6 +217,8 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
                 rows.append(_row(f"{env_id} pixels {size}x{size}", "frames/s", samples,
                                  **_scene(env), renderer=str(rendering.gl_info()), cpu=cpu))
                 env.close()
+            if env_id.startswith("testbed/Racing"):
+                rows += racing_rows(env_id, steps, repeats, cpu)
             if memory_resets:
                 growth = memory_growth(env_id, memory_resets, obs_mode="state")
                 rows.append(_row(f"{env_id} memory growth, {memory_resets} resets+renders", "MB",

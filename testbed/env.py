@@ -88,6 +88,9 @@ class MujocoEnv(gym.Env):
         """Ground truth for ``info``: the learner never needs it, tests and logs do."""
         raise NotImplementedError
 
+    def _task_before_render(self) -> None:
+        """Update what only drawing needs (a camera that follows the car, say)."""
+
     # ----- Gymnasium API -----------------------------------------------------------
     @property
     def dt(self) -> float:
@@ -114,6 +117,7 @@ class MujocoEnv(gym.Env):
             height, width = self.render_size
             self._video_renderer = CameraRenderer(self.physics.model, height, width,
                                                   self.render_quality, self.render_camera)
+        self._task_before_render()
         return self._video_renderer.render(self.physics.data)
 
     def close(self):
@@ -132,7 +136,12 @@ class MujocoEnv(gym.Env):
             height, width = self.image_size
             self._observation_renderer = CameraRenderer(self.physics.model, height, width, "fast",
                                                         self.observation_camera)
+        self._task_before_render()
         return self._observation_renderer.render(self.physics.data)
+
+    def renderers(self) -> list[CameraRenderer]:
+        """The GL renderers made so far (a task re-uploads meshes it rewrites to each)."""
+        return [r for r in (self._observation_renderer, self._video_renderer) if r is not None]
 
     def _observation(self) -> np.ndarray:
         if self.obs_mode == PIXELS:

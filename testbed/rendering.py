@@ -109,6 +109,13 @@ class CameraRenderer:
             out = np.empty((self.height, self.width, 3), dtype=np.uint8)
         return self._renderer.render(out=out)
 
+    def upload_mesh(self, mesh_id: int) -> None:
+        """Send a mesh whose vertices changed in the model to this renderer's GPU copy."""
+        if self._renderer is None:
+            raise RuntimeError("upload_mesh() called after close()")
+        self._renderer._gl_context.make_current()
+        mujoco.mjr_uploadMesh(self._model, self._renderer._mjr_context, mesh_id)
+
     def close(self) -> None:
         """Free the GL context; safe to call twice. Call it from the creating thread."""
         renderer, self._renderer = getattr(self, "_renderer", None), None
