@@ -42,6 +42,12 @@ _register("testbed/RacingDiscrete-v0", "tasks.racing:RacingEnv",
 _register("testbed/RacingDiscrete5-v0", "tasks.racing:RacingEnv",
           "Racing with CarRacing's five actions: nothing, left, right, gas, brake", 1000,
           action_set="carracing")
+_register("testbed/Warehouse-v0", "tasks.warehouse:WarehouseEnv",
+          "A camera robot in a random warehouse of shelving aisles; (linear, angular) velocity",
+          1000)
+_register("testbed/WarehouseDiscrete-v0", "tasks.warehouse:WarehouseEnv",
+          "Warehouse robot with the paper's three actions: straight, left, right", 1000,
+          action_set="paper")
 
 
 def expert_action(env: gymnasium.Env):

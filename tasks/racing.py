@@ -23,7 +23,7 @@ from dm_control import mjcf
 from tasks.tracks import Track, TrackConfig, generate_track
 from testbed.assets import asset_path
 from testbed.env import PIXELS, MujocoEnv
-from testbed.physics import Physics, load_mjcf
+from testbed.physics import GroundVehiclePhysics, load_mjcf
 
 #: The paper's three base policies (section 3.2): forward, left, right as (steer, gas, brake).
 PAPER_ACTIONS = np.array([[0.0, 0.5, 0.0], [-1.0, 0.25, 0.0], [1.0, 0.25, 0.0]], np.float32)
@@ -102,11 +102,11 @@ def _quad_faces(quads: int) -> np.ndarray:
     return (base + np.array([0, 1, 2, 0, 2, 3])).ravel()
 
 
-class RacingPhysics(Physics):
+class RacingPhysics(GroundVehiclePhysics):
+    root_joint = "car/car_root/"
+
     def __init__(self, model):
         super().__init__(model)
-        self.root_qpos = model.jnt_qposadr[self.id("joint", "car/car_root/")]
-        self.root_dof = model.jnt_dofadr[self.id("joint", "car/car_root/")]
         self.chassis = self.id("body", "car/chassis")
         self.wheel_dofs = np.array([model.jnt_dofadr[self.id("joint", f"car/{w}_wheel")]
                                     for w in WHEELS])
@@ -121,26 +121,6 @@ class RacingPhysics(Physics):
             geom = self.id("geom", name)
             model.geom_pos[geom] = 0.0
             model.geom_quat[geom] = (1.0, 0.0, 0.0, 0.0)
-
-    def pose(self) -> tuple[float, float, float]:
-        """(x, y, yaw) of the chassis."""
-        qpos = self.data.qpos[self.root_qpos:self.root_qpos + 7]
-        w, x, y, z = qpos[3:7]
-        return float(qpos[0]), float(qpos[1]), math.atan2(2 * (w * z + x * y),
-                                                           1 - 2 * (y * y + z * z))
-
-    def planar_velocity(self) -> tuple[float, float, float]:
-        """(forward, leftward, yaw rate) in the car's frame, m/s and rad/s."""
-        qvel = self.data.qvel[self.root_dof:self.root_dof + 6]
-        _, _, yaw = self.pose()
-        c, s = math.cos(yaw), math.sin(yaw)
-        return (float(c * qvel[0] + s * qvel[1]), float(-s * qvel[0] + c * qvel[1]),
-                float(qvel[5]))
-
-    def place_car(self, x: float, y: float, yaw: float) -> None:
-        qpos = self.data.qpos
-        qpos[self.root_qpos:self.root_qpos + 3] = (x, y, 0.0)  # the chassis sits 0.14 m above
-        qpos[self.root_qpos + 3:self.root_qpos + 7] = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))
 
     def write_track(self, track: Track, kerb_width: float) -> None:
         """Fill the road meshes with ``track``'s tiles (in two shades) and corner kerbs."""
@@ -238,7 +218,7 @@ class RacingEnv(MujocoEnv):
         self.physics.write_track(self.track, self.track_config.kerb_width)
         self._upload_road()
         start = self.track.centre[0]
-        self.physics.place_car(float(start[0]), float(start[1]), float(self.track.heading[0]))
+        self.physics.place(float(start[0]), float(start[1]), float(self.track.heading[0]))
         self.visited = np.zeros(self.track.n_tiles, bool)
         self._tile, self._lateral = 0, 0.0
         self._steps_reward = 0.0

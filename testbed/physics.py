@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
 from dm_control import mjcf
@@ -66,3 +68,35 @@ class Physics:
 
     def has_external_forces(self) -> bool:
         return bool(np.any(self.data.qfrc_applied) or np.any(self.data.xfrc_applied))
+
+
+class GroundVehiclePhysics(Physics):
+    """A scene whose vehicle rides on a free joint named ``root_joint`` over flat ground."""
+
+    root_joint = ""
+
+    def __init__(self, model: mujoco.MjModel):
+        super().__init__(model)
+        joint = self.id("joint", self.root_joint)
+        self.root_qpos, self.root_dof = model.jnt_qposadr[joint], model.jnt_dofadr[joint]
+
+    def pose(self) -> tuple[float, float, float]:
+        """(x, y, yaw) of the vehicle."""
+        qpos = self.data.qpos[self.root_qpos:self.root_qpos + 7]
+        w, x, y, z = qpos[3:7]
+        return float(qpos[0]), float(qpos[1]), math.atan2(2 * (w * z + x * y),
+                                                           1 - 2 * (y * y + z * z))
+
+    def planar_velocity(self) -> tuple[float, float, float]:
+        """(forward, leftward, yaw rate) in the vehicle's frame, m/s and rad/s."""
+        qvel = self.data.qvel[self.root_dof:self.root_dof + 6]
+        _, _, yaw = self.pose()
+        c, s = math.cos(yaw), math.sin(yaw)
+        return (float(c * qvel[0] + s * qvel[1]), float(-s * qvel[0] + c * qvel[1]),
+                float(qvel[5]))
+
+    def place(self, x: float, y: float, yaw: float) -> None:
+        """Put the vehicle at (x, y) on the ground facing ``yaw``; velocities are untouched."""
+        qpos = self.data.qpos
+        qpos[self.root_qpos:self.root_qpos + 3] = (x, y, 0.0)
+        qpos[self.root_qpos + 3:self.root_qpos + 7] = (math.cos(yaw / 2), 0, 0, math.sin(yaw / 2))

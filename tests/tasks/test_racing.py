@@ -137,7 +137,7 @@ def test_leaving_the_playfield_costs_100_and_ends_the_episode():
     env = RacingEnv("state")
     env.reset(seed=0)
     limit = env.track_config.playfield
-    env.physics.place_car(limit + 1.0, 0.0, 0.0)
+    env.physics.place(limit + 1.0, 0.0, 0.0)
     _, reward, terminated, _, _ = env.step(np.array([0.0, 0.0, 0.0], np.float32))
     assert terminated and reward == pytest.approx(-100.1)
 

@@ -1,0 +1,117 @@
+"""The warehouse: layouts, the robot's drive, the demonstrator, the push."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy import ndimage
+
+import tasks
+from tasks.warehouse import MAX_ANGULAR, RACK_DEPTH, WarehouseEnv, draw_layout, layout_problems
+
+
+def _free_space(layout, resolution=0.05, robot_radius=0.36):
+    """Occupancy of the hall inflated by the robot's radius: True where its centre may go."""
+    x0, x1, y0, y1 = layout.walls
+    xs = np.arange(x0, x1, resolution)
+    ys = np.arange(y0, y1, resolution)
+    gx, gy = np.meshgrid(xs, ys, indexing="ij")
+    blocked = np.zeros(gx.shape, bool)
+    for y in layout.row_y:
+        blocked |= (np.abs(gx) <= layout.half_length) & (np.abs(gy - y) <= RACK_DEPTH / 2)
+    for x, y, hx, hy, _ in layout.clutter:
+        blocked |= (np.abs(gx - x) <= hx) & (np.abs(gy - y) <= hy)
+    blocked = ndimage.binary_dilation(blocked, iterations=int(robot_radius / resolution))
+    border = int(robot_radius / resolution)
+    blocked[:border], blocked[-border:], blocked[:, :border], blocked[:, -border:] = (True,) * 4
+    return ~blocked, xs, ys
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_every_aisle_is_reachable_and_the_robot_starts_free(seed):
+    env = WarehouseEnv("state")
+    env.reset(seed=seed)
+    layout = env.layout
+    assert not layout_problems(layout)
+    assert 3 <= layout.aisles <= 5
+    free, xs, ys = _free_space(layout)
+    regions, _ = ndimage.label(free)
+    x, y, _ = env.physics.pose()
+    start = regions[np.argmin(np.abs(xs - x)), np.argmin(np.abs(ys - y))]
+    assert start > 0, "the robot starts inside an obstacle"
+    for centre in layout.aisle_y:
+        for end in (-layout.half_length + 0.5, 0.0, layout.half_length - 0.5):
+            assert regions[np.argmin(np.abs(xs - end)), np.argmin(np.abs(ys - centre))] == start
+    _, _, _, _, info = env.step(np.zeros(2, np.float32))
+    assert info["collisions"] == 0
+
+
+def test_same_seed_same_layout_other_seed_differs():
+    a, b = (draw_layout(np.random.default_rng(4)) for _ in range(2))
+    np.testing.assert_array_equal(a.row_y, b.row_y)
+    np.testing.assert_array_equal(a.clutter, b.clutter)
+    c = draw_layout(np.random.default_rng(5))
+    assert a.row_y.shape != c.row_y.shape or not np.allclose(a.row_y, c.row_y)
+
+
+@pytest.mark.parametrize("command", [(0.5, 0.0), (0.3, 0.8), (0.0, -1.0), (-0.4, 0.0)])
+def test_commanded_velocities_are_reached_within_10_percent_after_half_a_second(command):
+    env = WarehouseEnv("state")
+    env.reset(seed=0)
+    for _ in range(5):  # 10 Hz control: 0.5 s
+        _, _, _, _, info = env.step(np.array(command, np.float32))
+    linear, angular = command
+    assert info["forward_speed"] == pytest.approx(linear, abs=0.1 * max(abs(linear), 0.1))
+    assert info["yaw_rate"] == pytest.approx(angular, abs=0.1 * max(abs(angular), 0.1))
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_demonstrator_keeps_to_the_aisle_centre_and_never_collides(seed):
+    env = gym.make("testbed/Warehouse-v0", obs_mode="state")
+    env.reset(seed=seed)
+    offsets = []
+    for _ in range(1000):
+        _, _, _, _, info = env.step(tasks.expert_action(env))
+        assert info["collisions"] == 0
+        if info["aisle"] >= 0:
+            offsets.append(info["aisle_offset"])
+        physics = env.unwrapped.physics
+        assert not physics.has_external_forces()  # only the wheels move the robot
+    assert len(offsets) > 800
+    assert np.sqrt(np.mean(np.square(offsets))) < 0.15
+
+
+def test_push_moves_the_robot_and_the_demonstrator_recovers():
+    env = WarehouseEnv("state")
+    env.reset(seed=1)
+    for _ in range(20):
+        env.step(env.expert_action())
+    env.push(displacement=(0.0, 0.4, 0.3))
+    _, _, _, _, info = env.step(env.expert_action())
+    assert abs(info["aisle_offset"]) > 0.3
+    for _ in range(40):
+        _, _, _, _, info = env.step(env.expert_action())
+    assert abs(info["aisle_offset"]) < 0.1
+    env.push(velocity=(0.0, 1.0))
+    assert env.physics.planar_velocity()[1] != 0.0
+    with pytest.raises(ValueError, match="push takes a finite velocity"):
+        env.push(velocity=(np.nan, 0.0))
+
+
+def test_pixels_show_the_aisle_and_change_as_the_robot_drives():
+    env = WarehouseEnv("pixels", image_size=(48, 64))
+    first, _ = env.reset(seed=2)
+    assert first.shape == (48, 64, 3) and first.std() > 20
+    for _ in range(10):
+        later, *_ = env.step(env.expert_action())
+    assert np.abs(later.astype(int) - first.astype(int)).mean() > 3
+
+
+def test_discrete_mode_and_bad_settings():
+    env = WarehouseEnv("state", action_set="paper")
+    assert env.action_space.n == 3
+    env.reset(seed=0)
+    assert env.action_space.contains(env.expert_action())
+    with pytest.raises(ValueError, match="reward must be one of"):
+        WarehouseEnv("state", reward="money")
+    with pytest.raises(ValueError, match="is outside Box"):
+        WarehouseEnv("state").step(np.array([0.1, MAX_ANGULAR * 2], np.float32))
