@@ -329,17 +329,26 @@ def cmd_run(args) -> None:
         print(f"preference from a {len(actions)}-step demonstration: {path}")
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
                                         seed=args.seed)
+    labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
+              for a in agent.env_actions]
+    recorder = _recorder(args, model, labels)
+    if recorder is not None:
+        recorder.log_preference(preference)
     bar = _progress_bar(args.episodes, "episodes")
     results = []
     for episode in range(args.episodes):
         observation, _ = env.reset(seed=args.seed + episode)
         agent.reset()
+        if recorder is not None:
+            recorder.begin_episode(episode)
         total, steps = 0.0, 0
         while True:
             action = agent.act(observation)
+            if recorder is not None:
+                recorder.log_step(observation, agent)
+                physics = env.unwrapped.physics
+                recorder.log_scene(physics.model, physics.data)
             if args.explain and episode == 0 and steps == 0:
-                labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
-                          for a in agent.env_actions]
                 bar.clear()
                 print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")
                 print(planning.explain(agent.last_plan, labels))
@@ -353,6 +362,9 @@ def cmd_run(args) -> None:
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     bar.close()
+    if recorder is not None:
+        recorder.close()
+        print(f"wrote the Rerun recording {args.rrd}" if args.rrd else "streamed to Rerun")
     summary = {"env_id": env_id, "episodes": args.episodes,
                "success_rate": float(np.mean([r["success"] for r in results])),
                "mean_return": float(np.mean([r["return"] for r in results])),
@@ -362,6 +374,30 @@ def cmd_run(args) -> None:
     out.write_text(json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
           f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
+
+
+def _recorder(args, model, labels):
+    """A Rerun logger for ``--rrd``, ``--spawn`` or ``--connect``; None without them."""
+    if not (args.rrd or args.spawn or args.connect):
+        return None
+    from viz.recording import RunRecorder
+
+    return RunRecorder(model, labels, path=args.rrd, spawn=args.spawn, connect=args.connect,
+                       plan_every=args.plan_every, application=f"aif-testbed run {args.env_id}")
+
+
+def cmd_viz(args) -> None:
+    """Open a recording in Rerun's viewer (``--web``: its web viewer on loopback)."""
+    import shutil
+    import subprocess
+    import sys
+
+    path = pathlib.Path(args.path)
+    if not path.is_file():
+        raise CommandError(f"{path} is not a file; pass an .rrd written with --rrd")
+    viewer = shutil.which("rerun") or str(pathlib.Path(sys.executable).parent / "rerun")
+    command = [viewer, str(path)] + (["--web-viewer", "--bind", "127.0.0.1"] if args.web else [])
+    raise SystemExit(subprocess.call(command))
 
 
 def dataclasses_asdict(value) -> dict:
@@ -521,7 +557,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
+    sub.add_argument("--rrd", help="write a Rerun recording here (headless)")
+    sub.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
+    sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
+    sub.add_argument("--plan-every", type=_positive, default=10,
+                     help="log the plan panels every this many decisions")
     sub.set_defaults(run=cmd_run)
+
+    sub = commands.add_parser("viz", help="open a Rerun recording",
+                              epilog="example: testbed viz runs/mc/run.rrd --web")
+    sub.add_argument("path")
+    sub.add_argument("--web", action="store_true",
+                     help="serve Rerun's web viewer on 127.0.0.1 (for a server without a screen)")
+    sub.set_defaults(run=cmd_viz)
 
     sub = commands.add_parser("demo", help="the main job: an expert mountain-car episode on video")
     sub.add_argument("--out", default="runs/demo", help="output folder")

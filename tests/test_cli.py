@@ -132,3 +132,30 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert (run / "preference.json").is_file()
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--rho", "0"]) == 2
     assert "rho must be" in capsys.readouterr().err
+
+
+def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeypatch):
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    data, run, rrd = tmp_path / "data", tmp_path / "run", tmp_path / "run.rrd"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "4", "--max-steps", "30",
+                 "--obs-mode", "state", "--out", str(data)]) == 0
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 0
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+                 "--K", "3", "--D", "2", "--N", "8", "--rrd", str(rrd), "--plan-every", "5"]) == 0
+    rows = Counter()
+    for chunk in RrdReader(rrd).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
+    assert rows["/real/observation/mean/0"] == steps
+    assert rows["/posterior/observation/mean/0"] == steps
+    assert rows["/imagined/observation/upper/0"] == steps
+    assert rows["/belief/posterior/mean/0"] == steps and rows["/belief/kl"] == steps - 1
+    decisions = -(-steps // 5)
+    assert rows["/plan/G"] == decisions and rows["/plan/tree"] == decisions
+    assert rows["/preference/observation/mean/0"] == 1
+    assert any(path.startswith("/scene/geoms/car_chassis") for path in rows)

@@ -98,16 +98,22 @@ class ActiveInferenceAgent:
         self.belief = None
         self.previous_action = torch.zeros(1, self.model.action_size)
         self.last_plan: Plan | None = None
+        self.last_posterior: Gaussian | None = None  # for loggers: the filter's last step
+        self.last_prior: Gaussian | None = None
 
     @torch.no_grad()
     def act(self, observation):
         """The env action for ``observation``, which followed the agent's previous action."""
         samples = self.config.samples
-        if self.belief is None:
+        first = self.belief is None
+        if first:
             self.belief = torch.zeros(samples, self.model.config.state_size)
         prepared = self.model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])
-        posterior = self.model.posterior(self.belief, self.previous_action.expand(samples, -1),
+        actions = self.previous_action.expand(samples, -1)
+        self.last_prior = None if first else self.model.transition(self.belief, actions)
+        posterior = self.model.posterior(self.belief, actions,
                                          prepared.expand(samples, *prepared.shape[1:]))
+        self.last_posterior = posterior
         self.belief = posterior.mean + posterior.std * torch.randn(
             posterior.std.shape, generator=self.generator)
         self.last_plan = self.planner.plan(self.belief)

@@ -1,0 +1,246 @@
+"""Rerun recordings of an acting agent: real against reconstructed and imagined, beliefs,
+the planner's tree, the preferred observation and the MuJoCo scene in 3D.
+
+Only the command-line layer imports this module; the agent loop gets a
+:class:`RunRecorder` as an opaque logger. Everything goes on one ``step`` timeline
+(and an ``episode`` one). Entity paths:
+
+- ``real/observation``, ``posterior/observation``, ``imagined/observation``: images, or for
+  vector observations one series per dimension (``.../mean/<i>``, ``.../upper/<i>``,
+  ``.../lower/<i>`` for plus or minus one sigma);
+- ``belief/posterior/{mean,std}/<i>``, ``belief/prior/{mean,std}/<i>``, ``belief/kl``;
+- ``plan/G``, ``plan/risk``, ``plan/ambiguity`` (bar charts over the root policies),
+  ``plan/G/<policy>`` series, ``plan/chosen``, ``plan/tree`` (graph),
+  ``plan/imagined/<policy>`` (the mean decoded observation K steps ahead);
+- ``preference/observation``; ``scene/geoms/<name>`` (3D, with poses each step).
+"""
+
+from __future__ import annotations
+
+import pathlib
+
+import mujoco
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+import torch
+
+from training.model import Gaussian, StateSpaceModel
+from training.planner import Plan
+
+JPEG_QUALITY = 85
+
+
+def _image(tensor: torch.Tensor) -> np.ndarray:
+    """(3, H, W) in [0, 1] -> (H, W, 3) uint8."""
+    array = tensor.detach().clamp(0, 1).permute(1, 2, 0).numpy()
+    return (array * 255 + 0.5).astype(np.uint8)
+
+
+def blueprint(image_observations: bool) -> rrb.Blueprint:
+    """Real, reconstructed and imagined side by side; the plan panel; the belief series."""
+    view = rrb.Spatial2DView if image_observations else rrb.TimeSeriesView
+    return rrb.Blueprint(
+        rrb.Vertical(
+            rrb.Horizontal(view(origin="real", name="real"),
+                           view(origin="posterior", name="reconstructed"),
+                           view(origin="imagined", name="imagined (open loop)"),
+                           view(origin="preference", name="preferred"),),
+            rrb.Horizontal(rrb.BarChartView(origin="plan/G", name="G per policy"),
+                           rrb.BarChartView(origin="plan/risk", name="risk"),
+                           rrb.BarChartView(origin="plan/ambiguity", name="ambiguity"),
+                           rrb.GraphView(origin="plan/tree", name="search tree"),
+                           rrb.Spatial2DView(origin="plan/imagined", name="imagined per policy")
+                           if image_observations else
+                           rrb.TimeSeriesView(origin="plan/G", name="G over time")),
+            rrb.Horizontal(rrb.TimeSeriesView(origin="belief", name="belief"),
+                           rrb.Spatial3DView(origin="scene", name="scene")),
+        ),
+        collapse_panels=True,
+    )
+
+
+class RunRecorder:
+    """Logs one ``testbed run`` to an .rrd file, a spawned viewer or a remote one."""
+
+    def __init__(self, model: StateSpaceModel, policy_labels: list[str], *,
+                 path: str | pathlib.Path | None = None, spawn: bool = False,
+                 connect: str | None = None, plan_every: int = 10,
+                 application: str = "aif-testbed"):
+        if plan_every < 1:
+            raise ValueError(f"plan_every must be >= 1, got {plan_every}")
+        if sum(bool(x) for x in (path, spawn, connect)) != 1:
+            raise ValueError("give exactly one of path, spawn or connect")
+        self.model, self.labels, self.plan_every = model, policy_labels, plan_every
+        self.images = bool(getattr(model, "is_image", False))
+        self.stream = rr.RecordingStream(application, make_default=False)
+        if path:
+            path = pathlib.Path(path)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            self.stream.save(str(path), default_blueprint=blueprint(self.images))
+        elif spawn:
+            self.stream.spawn(default_blueprint=blueprint(self.images))
+        else:
+            self.stream.connect_grpc(connect, default_blueprint=blueprint(self.images))
+        self.step = 0
+        self._imagined: torch.Tensor | None = None
+        self._decisions = 0
+        self._scene_geoms: list[tuple[int, str]] = []
+
+    # ----- timeline -------------------------------------------------------------------------
+    def begin_episode(self, episode: int) -> None:
+        self._imagined = None
+        self.stream.set_time("episode", sequence=episode)
+
+    def _tick(self) -> None:
+        self.stream.set_time("step", sequence=self.step)
+
+    # ----- observations and beliefs -------------------------------------------------------------
+    def _log_observation(self, path: str, mean: torch.Tensor, std: torch.Tensor | None = None):
+        if self.images:
+            self.stream.log(path, rr.Image(_image(mean)).compress(jpeg_quality=JPEG_QUALITY))
+            return
+        for index, value in enumerate(mean.reshape(-1).tolist()):
+            self.stream.log(f"{path}/mean/{index}", rr.Scalars(value))
+            if std is not None:
+                sigma = float(std.reshape(-1)[index])
+                self.stream.log(f"{path}/upper/{index}", rr.Scalars(value + sigma))
+                self.stream.log(f"{path}/lower/{index}", rr.Scalars(value - sigma))
+
+    def _log_gaussian(self, path: str, distribution: Gaussian) -> None:
+        for name, values in (("mean", distribution.mean), ("std", distribution.std)):
+            for index, value in enumerate(values.reshape(-1).tolist()):
+                self.stream.log(f"{path}/{name}/{index}", rr.Scalars(value))
+
+    @torch.no_grad()
+    def log_step(self, observation, agent) -> None:
+        """After ``agent.act(observation)``: the observation, its reconstruction from the
+        filtered belief, the open-loop imagination and the posterior and prior."""
+        self._tick()
+        model = self.model
+        prepared = model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])[0]
+        self._log_observation("real/observation", prepared)
+        posterior = agent.last_posterior
+        summary = Gaussian(posterior.mean.mean(0), posterior.std.mean(0))
+        self._log_gaussian("belief/posterior", summary)
+        if agent.last_prior is not None:
+            prior = Gaussian(agent.last_prior.mean.mean(0), agent.last_prior.std.mean(0))
+            self._log_gaussian("belief/prior", prior)
+            kl = torch.distributions.kl_divergence(
+                torch.distributions.Normal(summary.mean, summary.std),
+                torch.distributions.Normal(prior.mean, prior.std)).sum()
+            self.stream.log("belief/kl", rr.Scalars(float(kl)))
+        decoded = model.decode(agent.belief)
+        self._log_observation("posterior/observation", decoded.mean.mean(0),
+                              decoded.mean.std(0) if not self.images else None)
+        if self._imagined is None:
+            self._imagined = agent.belief.clone()
+        imagined = model.decode(self._imagined)
+        self._log_observation("imagined/observation", imagined.mean.mean(0),
+                              imagined.mean.std(0) if not self.images else None)
+        self._imagined = model.transition(
+            self._imagined, agent.previous_action.expand(len(self._imagined), -1)).sample()
+        if self._decisions % self.plan_every == 0 and agent.last_plan is not None:
+            self.log_plan(agent.last_plan)
+        self._decisions += 1
+        self.step += 1
+
+    def log_plan(self, plan: Plan) -> None:
+        """One decision: G, risk and ambiguity per root policy, the tree, imagined outcomes."""
+        root = plan.levels[0]
+        risk = root["risk"].sum(1).tolist()
+        ambiguity = root["ambiguity"].sum(1).tolist()
+        self.stream.log("plan/G", rr.BarChart(plan.G.tolist()))
+        self.stream.log("plan/risk", rr.BarChart(risk))
+        self.stream.log("plan/ambiguity", rr.BarChart(ambiguity))
+        for label, value in zip(self.labels, plan.G.tolist(), strict=True):
+            self.stream.log(f"plan/G/{label}", rr.Scalars(value))
+        self.stream.log("plan/chosen", rr.TextLog(f"policy {self.labels[plan.action_index]}"))
+        ids, names, edges = ["root"], ["belief"], []
+        count = len(self.labels)
+        for depth, level in enumerate(plan.levels):
+            for branch, value in enumerate(level["G"].tolist()):
+                node = f"d{depth}b{branch}"
+                path = [self.labels[(branch // count**k) % count] for k in range(depth, -1, -1)]
+                ids.append(node)
+                names.append(f"{'-'.join(path)}\nG={value:.1f}")
+                edges.append(("root" if depth == 0 else f"d{depth - 1}b{branch // count}", node))
+        self.stream.log("plan/tree", rr.GraphNodes(ids, labels=names),
+                        rr.GraphEdges(edges, graph_type="directed"))
+        if self.images:
+            for label, image in zip(self.labels, root["observation_means"][:, -1], strict=True):
+                self.stream.log(f"plan/imagined/{label}",
+                                rr.Image(_image(image)).compress(jpeg_quality=JPEG_QUALITY))
+
+    @torch.no_grad()
+    def log_preference(self, preference: Gaussian) -> None:
+        decoded = self.model.decode(preference.mean[None])
+        mean = decoded.mean[0]
+        if self.images:
+            self.stream.log("preference/observation", rr.Image(_image(mean)), static=True)
+        else:
+            for index, value in enumerate(mean.reshape(-1).tolist()):
+                self.stream.log(f"preference/observation/mean/{index}", rr.Scalars(value),
+                                static=True)
+
+    # ----- the MuJoCo scene -----------------------------------------------------------------------
+    def log_scene(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+        """Geoms in 3D: shapes once (static), poses of the moving ones every call."""
+        if not self._scene_geoms:
+            self._scene_geoms = _log_geometry(self.stream, model)
+        self._tick()
+        for geom, path in self._scene_geoms:
+            if model.geom_bodyid[geom] != 0:
+                self.stream.log(path, rr.Transform3D(translation=data.geom_xpos[geom],
+                                                     mat3x3=data.geom_xmat[geom].reshape(3, 3)))
+
+    def close(self) -> None:
+        self.stream.flush()
+        self.stream.disconnect()
+
+
+def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:
+    material = model.geom_matid[geom]
+    rgba = model.mat_rgba[material] if material >= 0 else model.geom_rgba[geom]
+    return (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
+
+
+def _log_geometry(stream: rr.RecordingStream, model: mujoco.MjModel) -> list[tuple[int, str]]:
+    """Log each drawn geom's shape in its own frame; returns (geom id, entity path)."""
+    logged = []
+    kinds = mujoco.mjtGeom
+    for geom in range(model.ngeom):
+        if model.geom_group[geom] >= 3 or model.geom_rgba[geom, 3] == 0:
+            continue
+        name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom{geom}"
+        path = f"scene/geoms/{name.replace('/', '_')}"
+        size, colour, kind = model.geom_size[geom], _geom_colour(model, geom), model.geom_type[geom]
+        if kind == kinds.mjGEOM_BOX:
+            shape = rr.Boxes3D(half_sizes=[size], colors=[colour], fill_mode="solid")
+        elif kind == kinds.mjGEOM_SPHERE:
+            shape = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[colour],
+                                    fill_mode="solid")
+        elif kind in (kinds.mjGEOM_CYLINDER, kinds.mjGEOM_CAPSULE):
+            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[colour],
+                                   fill_mode="solid")
+        elif kind == kinds.mjGEOM_PLANE:
+            extent = size[:2] if size[0] > 0 else (20.0, 20.0)
+            shape = rr.Boxes3D(half_sizes=[[extent[0], extent[1], 0.001]], colors=[colour],
+                               fill_mode="solid")
+        elif kind == kinds.mjGEOM_MESH:
+            mesh = model.geom_dataid[geom]
+            start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+            first, faces = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
+            shape = rr.Mesh3D(vertex_positions=model.mesh_vert[start:start + count],
+                              triangle_indices=model.mesh_face[first:first + faces],
+                              albedo_factor=colour)
+        else:
+            continue
+        stream.log(path, shape, static=True)
+        if model.geom_bodyid[geom] == 0:  # the world's geoms never move
+            quat = model.geom_quat[geom]
+            stream.log(path, rr.Transform3D(translation=model.geom_pos[geom],
+                                            quaternion=rr.Quaternion(xyzw=[*quat[1:], quat[0]])),
+                       static=True)
+        logged.append((geom, path))
+    return logged
