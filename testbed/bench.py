@@ -182,6 +182,66 @@ def racing_rows(env_id: str, steps: int, repeats: int, cpu: str) -> list[dict]:
     return rows
 
 
+def _decision_ms(plan, repeats: int, decisions: int) -> list[float]:
+    samples = []
+    plan()  # warm up
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(decisions):
+            plan()
+        samples.append((time.perf_counter() - start) / decisions * 1e3)
+    return samples
+
+
+def planner_rows(repeats: int, cpu: str) -> list[dict]:
+    """One decision of eq. 10: the paper's mountain-car settings (K=30, D=3, N=100, two
+    policies), batched and branch by branch, and a racing decision (K=10, D=2, N=2, three
+    policies, decoding 96x96 pixels with the table-A1 decoder). Untrained weights: the cost
+    does not depend on them. Part of the command-line layer (imports training lazily)."""
+    import numpy as np
+    import torch
+
+    from tasks.racing import PAPER_ACTIONS
+    from training.model import Gaussian, ModelConfig, StateSpaceModel
+    from training.planner import Planner, PlannerConfig, discrete_policies, loop_root_G
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rows = []
+    try:
+        with torch.no_grad():
+            model = StateSpaceModel(gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+                                    gym.spaces.Discrete(2), ModelConfig()).eval()
+            preference = Gaussian(torch.zeros(4), torch.ones(4))
+            planner = Planner(model, discrete_policies(2), preference,
+                              PlannerConfig(horizon=30, depth=3, samples=100))
+            belief = torch.randn(100, 4)
+            batched = _decision_ms(lambda: planner.plan(belief), repeats, 10)
+            looped = _decision_ms(lambda: loop_root_G(planner, belief), repeats, 3)
+            name = "decision, mountain car K=30 D=3 N=100 P=2"
+            rows.append(_row(f"{name}, batched", "ms", batched, renderer="n/a", cpu=cpu))
+            rows.append(_row(f"{name}, branch by branch", "ms", looped, renderer="n/a", cpu=cpu))
+            rows.append(_row(f"{name}, loop/batched", "x",
+                             [statistics.median(looped) / statistics.median(batched)],
+                             renderer="n/a", cpu=cpu))
+            pixels = StateSpaceModel(gym.spaces.Box(0, 255, (96, 96, 3), np.uint8),
+                                     gym.spaces.Box(np.array([-1, 0, 0], np.float32),
+                                                    np.array([1, 1, 1], np.float32)),
+                                     ModelConfig(state_size=16, hidden_size=128,
+                                                 hidden_layers=1)).eval()
+            planner = Planner(pixels, torch.tensor(PAPER_ACTIONS),
+                              Gaussian(torch.zeros(16), torch.ones(16)),
+                              PlannerConfig(horizon=10, depth=2, samples=2, rho=1e-4))
+            belief = torch.randn(2, 16)
+            racing = _decision_ms(lambda: planner.plan(belief), repeats, 2)
+            rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
+                             renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
+    finally:
+        torch.set_num_threads(threads)
+    return rows
+
+
 def torch_threads() -> int:
     import torch
 
@@ -190,7 +250,7 @@ def torch_threads() -> int:
 
 def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
         memory_resets: int = 10_000, dataset_episodes: int = 0,
-        training: bool = False) -> list[dict]:
+        training: bool = False, planner: bool = False) -> list[dict]:
     rows = []
     for env_id in env_ids if training else []:
         rows += training_rows(env_id)
@@ -199,6 +259,8 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
     original = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cpu = pin_to_one_core()
     try:
+        if planner:
+            rows += planner_rows(repeats, cpu)
         reference = gym.make("MountainCar-v0")
         rows.append(_row("gymnasium/MountainCar-v0 state", "steps/s",
                          [_rate(reference, steps, r) for r in range(repeats)],

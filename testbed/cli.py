@@ -119,7 +119,7 @@ def cmd_bench(args) -> None:
     env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v0"])]
     rows = bench.run(env_ids, steps=args.steps, repeats=args.repeats,
                      memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes,
-                     training=args.training)
+                     training=args.training, planner=args.planner)
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
@@ -464,6 +464,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="pixel episodes for the generate rows (1 and 2 workers); 0 skips them")
     sub.add_argument("--training", action="store_true",
                      help="also time training steps per preset (sequences/s)")
+    sub.add_argument("--planner", action="store_true",
+                     help="also time planner decisions (mountain car and racing settings)")
     sub.add_argument("--json", action="store_true", help="one JSON object per row")
     sub.set_defaults(run=cmd_bench)
 

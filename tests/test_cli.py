@@ -159,3 +159,18 @@ def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeyp
     assert rows["/plan/G"] == decisions and rows["/plan/tree"] == decisions
     assert rows["/preference/observation/mean/0"] == 1
     assert any(path.startswith("/scene/geoms/car_chassis") for path in rows)
+
+
+def test_bench_rows_for_racing_and_the_planner(capsys):
+    assert main(["bench", "--env", "testbed/Racing-v0", "--steps", "50", "--repeats", "1",
+                 "--memory-resets", "0", "--dataset-episodes", "0", "--planner", "--json"]) == 0
+    rows = {row["name"]: row for row in map(json.loads, capsys.readouterr().out.splitlines())}
+    assert rows["testbed/Racing-v0 reset with a new track"]["unit"] == "ms"
+    reference = rows["gymnasium/CarRacing-v3 pixels 96x96 (reference)"]["median"]
+    ratio = rows["testbed/Racing-v0 pixels 96x96 over CarRacing-v3"]["median"]
+    assert reference > 0 and ratio > 0
+    batched = rows["decision, mountain car K=30 D=3 N=100 P=2, batched"]["median"]
+    looped = rows["decision, mountain car K=30 D=3 N=100 P=2, branch by branch"]["median"]
+    assert rows["decision, mountain car K=30 D=3 N=100 P=2, loop/batched"]["median"] == \
+        pytest.approx(looped / batched)
+    assert rows["decision, racing K=10 D=2 N=2 P=3, 240 decodes"]["median"] > 0

@@ -189,6 +189,33 @@ class Planner:
         return _gaussian_entropy(spread.std), means.mean(1)
 
 
+@torch.no_grad()
+def loop_root_G(planner: Planner, belief: torch.Tensor) -> torch.Tensor:
+    """Eq. 10 the obvious way, recursing branch by branch: the reference that tests and
+    ``testbed bench --planner`` compare the batched :meth:`Planner.plan` against."""
+    config, model, preference = planner.config, planner.model, planner.preference
+
+    def branch_values(states: torch.Tensor, depth: int) -> torch.Tensor:
+        values = []
+        for policy in planner.policies:
+            flat, local = states, torch.zeros(())
+            actions = policy.expand(len(states), -1)
+            for _ in range(config.horizon):
+                flat = model.transition(flat, actions).sample()
+                stats = _sample_statistics(flat[None], config.state_variance_floor)
+                local = local + kl_divergence(stats, Gaussian(preference.mean[None],
+                                                              preference.std[None]))[0]
+                ambiguity, _ = planner._ambiguity(flat, 1)
+                local = local + ambiguity[0] / config.rho
+            if depth + 1 < config.depth:
+                children = branch_values(flat, depth + 1)
+                local = local + (torch.softmax(-config.gamma * children, 0) * children).sum()
+            values.append(local)
+        return torch.stack(values)
+
+    return branch_values(belief, 0)
+
+
 def discrete_policies(action_size: int) -> torch.Tensor:
     """One base policy per discrete action, as the one-hot actions the model was trained on."""
     return torch.eye(action_size)

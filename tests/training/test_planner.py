@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from training.model import Gaussian
-from training.planner import Planner, PlannerConfig, discrete_policies
+from training.planner import Planner, PlannerConfig, discrete_policies, loop_root_G
 
 
 class LinearGaussian:
@@ -118,3 +118,12 @@ def test_agent_acts_from_observations_alone():
     actions = {agent.act(np.array([x], np.float32)) for x in np.linspace(-1, 1, 5)}
     assert actions <= {0, 1}
     assert agent.last_plan.G.shape == (2,)
+
+
+def test_batched_tree_agrees_with_the_branch_by_branch_reference():
+    torch.manual_seed(1)
+    config = PlannerConfig(horizon=3, depth=3, samples=20_000, rho=0.5, gamma=0.3)
+    planner = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config)
+    batched = planner.plan(torch.zeros(20_000, 1)).G
+    reference = loop_root_G(planner, torch.zeros(20_000, 1))
+    torch.testing.assert_close(batched, reference, rtol=0.01, atol=0.05)
