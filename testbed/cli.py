@@ -297,6 +297,11 @@ def cmd_run(args) -> None:
     except ValueError as error:
         raise CommandError(str(error)) from error
     env_kwargs = _run_env_kwargs(args.model)
+    if args.video:
+        from viz.video import check_video_path
+
+        check_video_path(args.video)  # refuse a bad path before any work
+        env_kwargs.update(render_mode="rgb_array", render_size=(240, 320))
     env = gym.make(env_id, **env_kwargs)
     torch.manual_seed(args.seed)
     try:
@@ -342,6 +347,7 @@ def cmd_run(args) -> None:
         if recorder is not None:
             recorder.begin_episode(episode)
         total, steps = 0.0, 0
+        frames = [env.render()] if args.video and episode == 0 else None
         while True:
             action = agent.act(observation)
             if recorder is not None:
@@ -353,10 +359,16 @@ def cmd_run(args) -> None:
                 print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")
                 print(planning.explain(agent.last_plan, labels))
             observation, reward, terminated, truncated, info = env.step(action)
+            if frames is not None:
+                frames.append(env.render())
             total += float(reward)
             steps += 1
             if terminated or truncated:
                 break
+        if frames is not None:
+            from viz.video import write_video
+
+            write_video(frames, args.video, env.metadata["render_fps"])
         results.append({"episode": episode, "return": total, "steps": steps,
                         "success": bool(info.get("success", terminated))})
         bar.update(1)
@@ -374,6 +386,9 @@ def cmd_run(args) -> None:
     out.write_text(json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
           f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
+    if args.video:
+        print(f"wrote {pathlib.Path(args.video).resolve()} (episode 0)")
+    return summary
 
 
 def _recorder(args, model, labels):
@@ -407,20 +422,40 @@ def dataclasses_asdict(value) -> dict:
 
 
 def cmd_demo(args) -> None:
-    """The main job; later issues grow it into generate, train, plan and act."""
-    import tasks  # noqa: F401  (registers the ids)
-    from testbed.rollouts import record_episode
-    from viz.video import write_video
+    """The main job: the paper's mountain-car pipeline end to end in a few CPU minutes.
 
+    Generate switching-agent data, train the model, build the preference from a
+    demonstration, act by expected free energy, report the success rate, write a video.
+    """
     out = pathlib.Path(args.out)
-    episode = record_episode("testbed/MountainCar-v0", "expert", 200, seed=args.seed,
-                             render_size=(240, 320), render_quality="high")
-    video = write_video(episode.frames, out / "mountain_car_expert.mp4", episode.fps)
-    write_video(episode.frames[::2], out / "mountain_car_expert.gif", episode.fps / 2)
-    print(f"mountain car, scripted demonstrator: {episode.steps} steps, "
-          f"{'reached the flag' if episode.final_info['success'] else 'did not reach the flag'}")
-    print(f"wrote {video.resolve()}")
-    print(f"wrote {(out / 'mountain_car_expert.gif').resolve()}")
+    if out.exists() and any(out.iterdir()) and not args.overwrite:
+        raise CommandError(f"{out} is not empty; pass --overwrite or another --out")
+    env_id = "testbed/MountainCar-v0"
+    data, run = out / "data", out / "model"
+    if run.exists():
+        import shutil
+
+        shutil.rmtree(run)  # --overwrite was given
+    steps = [
+        ["generate", env_id, "--episodes", str(args.data_episodes), "--policy", "switching",
+         "--seed", str(args.seed), "--workers", "2", "--out", str(data), "--overwrite"],
+        ["train", env_id, "--data", str(data), "--out", str(run), "--preset", "cpu",
+         "--minutes", str(args.minutes), "--seed", str(args.seed)],
+        ["run", env_id, "--model", str(run), "--from-expert", "--episodes", str(args.episodes),
+         "--seed", str(args.seed), "--video", str(out / "agent.mp4"), "--rrd",
+         str(out / "agent.rrd"), "--summary", str(out / "run-summary.json")],
+    ]
+    for argv in steps:
+        print("$ testbed " + " ".join(argv), flush=True)
+        parsed = build_parser().parse_args(argv)
+        parsed.run(parsed)
+    summary = json.loads((out / "run-summary.json").read_text())
+    print(f"demo: success rate {summary['success_rate']:.2f} over {summary['episodes']} "
+          f"episodes (the paper's target is 0.9; see README, 'What is not solved yet')")
+    print("full protocol: testbed generate testbed/MountainCar-v0 --episodes 100 --policy "
+          "switching --out data/mc && testbed train testbed/MountainCar-v0 --data data/mc --out "
+          "runs/mc --preset cpu --minutes 10 && testbed run testbed/MountainCar-v0 --model "
+          "runs/mc --from-expert --episodes 100 --explain")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -559,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
+    sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
     sub.add_argument("--rrd", help="write a Rerun recording here (headless)")
     sub.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
     sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
@@ -573,9 +609,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="serve Rerun's web viewer on 127.0.0.1 (for a server without a screen)")
     sub.set_defaults(run=cmd_viz)
 
-    sub = commands.add_parser("demo", help="the main job: an expert mountain-car episode on video")
+    sub = commands.add_parser("demo", help="the main job: generate, train, prefer, act (mountain "
+                                           "car, a few CPU minutes)")
     sub.add_argument("--out", default="runs/demo", help="output folder")
+    sub.add_argument("--overwrite", action="store_true", help="replace what --out holds")
     sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--minutes", type=float, default=6.0, help="training time")
+    sub.add_argument("--data-episodes", type=_positive, default=100)
+    sub.add_argument("--episodes", type=_positive, default=10, help="agent episodes")
     sub.set_defaults(run=cmd_demo)
     return parser
 

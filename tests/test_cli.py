@@ -174,3 +174,20 @@ def test_bench_rows_for_racing_and_the_planner(capsys):
     assert rows["decision, mountain car K=30 D=3 N=100 P=2, loop/batched"]["median"] == \
         pytest.approx(looped / batched)
     assert rows["decision, racing K=10 D=2 N=2 P=3, 240 decodes"]["median"] > 0
+
+
+def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--minutes", "0.05", "--data-episodes", "4",
+                 "--episodes", "1"]) == 0
+    printed = capsys.readouterr().out
+    assert "$ testbed generate" in printed and "$ testbed train" in printed
+    assert "demo: success rate" in printed and "full protocol:" in printed
+    summary = json.loads((out / "run-summary.json").read_text())
+    assert summary["episodes"] == 1
+    frames = iio.imread(out / "agent.mp4")
+    assert len(frames) == summary["results"][0]["steps"] + 1
+    assert (out / "agent.rrd").stat().st_size > 0 and (out / "model" / "preference.json").is_file()
+    assert main(["demo", "--out", str(out)]) == 2  # an existing demo is not overwritten
+    assert "--overwrite" in capsys.readouterr().err
