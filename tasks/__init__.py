@@ -56,3 +56,20 @@ def expert_action(env: gymnasium.Env):
     if not hasattr(unwrapped, "expert_action"):
         raise TypeError(f"{unwrapped!r} has no scripted demonstrator (expert_action)")
     return unwrapped.expert_action()
+
+
+def record_demonstration(env: gymnasium.Env, seed: int):
+    """One episode of the scripted demonstrator from ``env.reset(seed=seed)``.
+
+    Returns (observations (T+1, ...), actions (T, ...), the last ``info``)."""
+    import numpy as np
+
+    observation, info = env.reset(seed=seed)
+    observations, actions = [observation], []
+    while True:
+        action = expert_action(env)
+        observation, _, terminated, truncated, info = env.step(action)
+        observations.append(observation)
+        actions.append(action)
+        if terminated or truncated:
+            return np.stack(observations), np.stack(actions), {**info, "terminated": terminated}

@@ -315,19 +315,11 @@ def cmd_run(args) -> None:
         except ValueError as error:
             raise CommandError(str(error)) from error
     else:
-        observation, info = env.reset(seed=args.seed + 10_000)
-        observations, actions = [observation], []
-        while True:
-            action = tasks.expert_action(env)
-            observation, _, terminated, truncated, info = env.step(action)
-            observations.append(observation)
-            actions.append(action)
-            if terminated or truncated:
-                break
-        if not info.get("success", terminated):
+        observations, actions, info = tasks.record_demonstration(env, seed=args.seed + 10_000)
+        if not info.get("success", info["terminated"]):
             raise CommandError("the demonstration did not reach the goal; pass --preference")
         preference = agents.preference_from_demonstration(
-            model, np.stack(observations), np.stack(actions), kind=args.preference_kind)
+            model, observations, actions, kind=args.preference_kind)
         path = pathlib.Path(args.model) / "preference.json"
         agents.save_preference(path, preference, env_id=env_id, kind=args.preference_kind,
                                demonstration_steps=len(actions))
@@ -399,6 +391,24 @@ def _recorder(args, model, labels):
 
     return RunRecorder(model, labels, path=args.rrd, spawn=args.spawn, connect=args.connect,
                        plan_every=args.plan_every, application=f"aif-testbed run {args.env_id}")
+
+
+def cmd_experiment(args) -> None:
+    import tasks  # noqa: F401  (registers the ids)
+    from testbed import experiment
+
+    try:
+        experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
+                       ray_address=args.ray)
+    except ValueError as error:
+        raise CommandError(str(error)) from error
+    out = pathlib.Path(args.out)
+    print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")
+    for row in experiment.summarise(
+            json.loads((out / "results.json").read_text())["cells"]):
+        print(f"{row['agent']:<18} {row['budget']:>6} episodes  success "
+              f"{row['success_mean']:.2f} +- {row['success_std']:.2f}  return "
+              f"{row['return_mean']:.1f} +- {row['return_std']:.1f}  ({row['seeds']} seeds)")
 
 
 def cmd_viz(args) -> None:
@@ -601,6 +611,19 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--plan-every", type=_positive, default=10,
                      help="log the plan panels every this many decisions")
     sub.set_defaults(run=cmd_run)
+
+    sub = commands.add_parser("experiment", help="the sample-efficiency experiment (figure 8)",
+                              epilog="example: testbed experiment sample-efficiency --task "
+                                     "mountain-car --preset smoke --seeds 2 --out runs/se")
+    sub.add_argument("name", choices=("sample-efficiency",))
+    sub.add_argument("--task", choices=("mountain-car", "racing"), required=True)
+    sub.add_argument("--preset", choices=("smoke", "paper"), default="smoke")
+    sub.add_argument("--seeds", type=_positive, default=10)
+    sub.add_argument("--workers", type=_positive, default=1, help="local processes")
+    sub.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                     help="run the cells on Ray (no address: a local instance)")
+    sub.add_argument("--out", required=True, help="experiment folder (finished cells are kept)")
+    sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",
                               epilog="example: testbed viz runs/mc/run.rrd --web")

@@ -1,0 +1,338 @@
+"""``testbed experiment sample-efficiency``: active inference against DQN (paper, figure 8).
+
+Every (agent, budget in episodes, seed) cell is one job, run on a local process pool or
+on Ray. A finished cell is written atomically to ``OUT/cells/<cell>.json``, so a killed
+experiment resumes where it stopped. ``results.csv``, ``results.json`` (mean and spread
+per agent and budget) and ``figure.png`` are rebuilt from the cells at the end.
+
+Part of the command-line layer: it composes tasks, datasets and training.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import os
+import pathlib
+import statistics
+import tempfile
+import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
+
+import gymnasium as gym
+import numpy as np
+
+TASKS = {"mountain-car": "testbed/MountainCar-v0", "racing": "testbed/RacingDiscrete-v0"}
+
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """What one preset runs; every SB3 setting the paper leaves open is stated here."""
+
+    budgets: tuple[int, ...]
+    agents: tuple[str, ...]
+    evaluation_episodes: int
+    max_steps: int | None  # episode cap for training and evaluation (None: the registered one)
+    train_preset: str  # the active-inference model's training preset
+    train_steps: int | None  # optimiser steps (a count, not minutes: cells are reproducible)
+    planner: dict  # K, D, N, rho for the active-inference arm
+    dqn: dict  # stable-baselines3 DQN settings
+
+
+MOUNTAIN_CAR_DQN = {"learning_rate": 1e-3, "gamma": 0.99, "exploration_initial_eps": 0.3,
+                    "exploration_final_eps": 0.3, "buffer_size": 100_000, "learning_starts": 1000,
+                    "target_update_interval": 500, "train_freq": 4, "batch_size": 64,
+                    "policy_kwargs": {"net_arch": [200, 200]}}
+RACING_DQN = {"learning_rate": 1e-4, "gamma": 0.99, "buffer_size": 20_000, "learning_starts": 1000,
+              "target_update_interval": 1000, "train_freq": 4, "batch_size": 32,
+              "optimize_memory_usage": False}
+
+PROTOCOLS = {
+    ("mountain-car", "paper"): Protocol(
+        (10, 100, 1000, 10000), ("active-inference", "dqn-state", "dqn-stack4"), 100, None,
+        "cpu", 6000, {"horizon": 30, "depth": 3, "samples": 100, "rho": 0.1}, MOUNTAIN_CAR_DQN),
+    ("mountain-car", "smoke"): Protocol(
+        (1, 2), ("active-inference", "dqn-state", "dqn-stack4"), 2, 60, "debug", None,
+        {"horizon": 3, "depth": 2, "samples": 8, "rho": 0.1},
+        {**MOUNTAIN_CAR_DQN, "learning_starts": 20, "buffer_size": 1000}),
+    ("racing", "paper"): Protocol(
+        (10, 100, 1000), ("active-inference", "dqn-cnn"), 100, None, "cpu", 3000,
+        {"horizon": 10, "depth": 2, "samples": 2, "rho": 1e-4}, RACING_DQN),
+    ("racing", "smoke"): Protocol(
+        (1,), ("active-inference", "dqn-cnn"), 1, 20, "debug", None,
+        {"horizon": 2, "depth": 1, "samples": 2, "rho": 1e-4},
+        {**RACING_DQN, "learning_starts": 5, "buffer_size": 200}),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class Cell:
+    task: str
+    agent: str
+    budget: int
+    seed: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.agent}-{self.budget}ep-seed{self.seed}"
+
+
+def _env_kwargs(agent: str, protocol: Protocol) -> dict:
+    if agent == "dqn-state":
+        return {"obs_mode": "state"}
+    if agent == "dqn-cnn":
+        return {"obs_mode": "pixels"}
+    return {}
+
+
+def _make_env(cell: Cell, protocol: Protocol):
+    env = gym.make(TASKS[cell.task], **_env_kwargs(cell.agent, protocol),
+                   **({"max_episode_steps": protocol.max_steps} if protocol.max_steps else {}))
+    if cell.agent == "dqn-stack4":  # an MLP on one noisy position has no memory: stack four
+        env = gym.wrappers.FlattenObservation(gym.wrappers.FrameStackObservation(env, 4))
+    return env
+
+
+def _evaluate(env, act, episodes: int, base_seed: int = 1_000_000) -> dict:
+    """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions."""
+    successes, returns, steps = [], [], []
+    for index in range(episodes):
+        observation, _ = env.reset(seed=base_seed + index)
+        reset = getattr(act, "reset", None)
+        if reset:
+            reset()
+        total, count = 0.0, 0
+        while True:
+            observation, reward, terminated, truncated, info = env.step(act(observation))
+            total += float(reward)
+            count += 1
+            if terminated or truncated:
+                break
+        successes.append(bool(info.get("success", terminated)))
+        returns.append(total)
+        steps.append(count)
+    return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
+            "mean_steps": float(np.mean(steps))}
+
+
+class _EpsilonOverEpisodes:
+    """Linear epsilon from 1 to 0.05 over the training length in episodes (SB3's own
+    schedule counts timesteps)."""
+
+    def __new__(cls, budget: int):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        class Callback(BaseCallback):
+            def _on_step(self) -> bool:
+                done = int(np.sum(self.locals["dones"]))
+                self.episodes = getattr(self, "episodes", 0) + done
+                fraction = min(self.episodes / max(budget, 1), 1.0)
+                self.model.exploration_rate = 1.0 + fraction * (0.05 - 1.0)
+                return True
+
+        return Callback()
+
+
+def run_dqn(cell: Cell, protocol: Protocol) -> dict:
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
+
+    torch.set_num_threads(1)
+    env = _make_env(cell, protocol)
+    settings = dict(protocol.dqn)
+    callbacks = [StopTrainingOnMaxEpisodes(max_episodes=cell.budget, verbose=0)]
+    if cell.agent == "dqn-cnn":
+        callbacks.append(_EpsilonOverEpisodes(cell.budget))
+        policy = "CnnPolicy"
+    else:
+        policy = "MlpPolicy"
+    model = DQN(policy, env, seed=cell.seed, verbose=0, device="cpu", **settings)
+    limit = env.spec.max_episode_steps or 1000
+    model.learn(total_timesteps=cell.budget * limit + 1, callback=CallbackList(callbacks))
+    result = _evaluate(env, lambda o: int(model.predict(o, deterministic=True)[0]),
+                       protocol.evaluation_episodes)
+    result["train_steps"] = int(model.num_timesteps)
+    return result
+
+
+def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> dict:
+    """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
+    build the preference from a demonstration, act."""
+    import torch
+
+    import tasks
+    from testbed import datasets
+    from training import agent as agents
+    from training import trainer
+    from training.planner import PlannerConfig
+
+    torch.set_num_threads(1)
+    env_id = TASKS[cell.task]
+    policy = "expert" if cell.task == "racing" else "switching"
+    data = work / "data"
+    datasets.generate(data, datasets.GenerationRequest(
+        env_id, cell.budget, policy, cell.seed, max_steps=protocol.max_steps), workers=1)
+    env = _make_env(cell, protocol)
+    import minari
+
+    space = minari.MinariDataset(data).observation_space
+    model_config, train_config = trainer.preset(protocol.train_preset, space)
+    if protocol.train_steps:
+        train_config.steps = protocol.train_steps
+    train_config.seed = cell.seed
+    trainer.train(data, work / "model", model_config, train_config, cache_root=work / "cache")
+    model = trainer.load_model(work / "model", env.observation_space, env.action_space)
+    observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
+    kind = "first" if cell.task == "racing" else "end"
+    preference = agents.preference_from_demonstration(model, observations, actions, kind=kind)
+    agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
+                                        PlannerConfig(**protocol.planner), seed=cell.seed)
+    return _evaluate(env, agent.act, protocol.evaluation_episodes)
+
+
+def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
+    """Run one cell and store its result atomically; returns the result."""
+    started = time.perf_counter()
+    if cell.agent == "active-inference":
+        with tempfile.TemporaryDirectory(dir=out) as work:
+            result = run_active_inference(cell, protocol, pathlib.Path(work))
+    else:
+        result = run_dqn(cell, protocol)
+    result = {**dataclasses.asdict(cell), **result,
+              "wall_seconds": round(time.perf_counter() - started, 1)}
+    path = out / "cells" / f"{cell.name}.json"
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
+    with os.fdopen(handle, "w") as file:
+        json.dump(result, file, indent=1)
+    os.replace(temporary, path)
+    return result
+
+
+def _cell_job(cell, protocol, out):  # a top-level function for the process pool and Ray
+    import tasks  # noqa: F401  (registers the ids in the worker)
+
+    return run_cell(cell, protocol, pathlib.Path(out))
+
+
+def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
+    return [Cell(task, agent, budget, seed) for agent in protocol.agents
+            for budget in protocol.budgets for seed in range(seeds)]
+
+
+def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
+        progress=print) -> list[dict]:
+    """Run every missing cell, then write the tables and the figure; returns all results."""
+    if (task, preset) not in PROTOCOLS:
+        raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
+                         f"{sorted(TASKS)} and presets smoke, paper")
+    protocol = PROTOCOLS[task, preset]
+    out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
+    (out / "cells").mkdir(parents=True, exist_ok=True)
+    manifest = {"task": task, "preset": preset, "seeds": seeds,
+                "protocol": dataclasses.asdict(protocol)}
+    manifest_path = out / "experiment.json"
+    if manifest_path.is_file():
+        previous = json.loads(manifest_path.read_text())
+        if {k: previous.get(k) for k in ("task", "preset")} != {"task": task, "preset": preset}:
+            raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
+                             "experiment; use another --out")
+    manifest_path.write_text(json.dumps(manifest, indent=1))
+    todo = [c for c in cells_for(task, protocol, seeds)
+            if not (out / "cells" / f"{c.name}.json").is_file()]
+    todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
+    # is a whole low-budget column
+    progress(f"{len(todo)} cells to run, {len(cells_for(task, protocol, seeds)) - len(todo)} "
+             f"already done in {out / 'cells'}")
+    if ray_address is not None:
+        import ray
+
+        ray.init(address=ray_address or None, ignore_reinit_error=True,
+                 include_dashboard=False, log_to_driver=False)
+        job = ray.remote(_cell_job)
+        pending = {job.remote(c, protocol, str(out)): c for c in todo}
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            result = ray.get(done[0])
+            progress(f"done {pending.pop(done[0]).name}: success {result['success_rate']:.2f}")
+            report(out, task)
+    elif workers > 1:
+        with ProcessPoolExecutor(workers) as pool:
+            futures = {pool.submit(_cell_job, c, protocol, str(out)): c for c in todo}
+            for future in as_completed(futures):
+                result = future.result()
+                progress(f"done {futures[future].name}: success {result['success_rate']:.2f}")
+                report(out, task)
+    else:
+        for cell in todo:
+            result = _cell_job(cell, protocol, str(out))
+            progress(f"done {cell.name}: success {result['success_rate']:.2f}")
+            report(out, task)
+    return report(out, task)
+
+
+def report(out: pathlib.Path, task: str) -> list[dict]:
+    """Rebuild the tables and the figure from the finished cells (after each one)."""
+    results = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+    write_tables(results, out)
+    write_figure(results, out / "figure.png", task)
+    return results
+
+
+def summarise(results: list[dict]) -> list[dict]:
+    """Mean and spread over seeds per (agent, budget)."""
+    groups: dict[tuple, list[dict]] = {}
+    for result in results:
+        groups.setdefault((result["agent"], result["budget"]), []).append(result)
+    rows = []
+    for (agent, budget), cell_results in sorted(groups.items()):
+        success = [r["success_rate"] for r in cell_results]
+        returns = [r["mean_return"] for r in cell_results]
+        rows.append({"agent": agent, "budget": budget, "seeds": len(cell_results),
+                     "success_mean": statistics.mean(success),
+                     "success_std": statistics.pstdev(success),
+                     "return_mean": statistics.mean(returns),
+                     "return_std": statistics.pstdev(returns)})
+    return rows
+
+
+def write_tables(results: list[dict], out: pathlib.Path) -> None:
+    rows = summarise(results)
+    with open(out / "results.csv", "w", newline="") as file:
+        writer = csv.DictWriter(file, fieldnames=list(rows[0]) if rows else ["agent"])
+        writer.writeheader()
+        writer.writerows(rows)
+    (out / "results.json").write_text(json.dumps({"summary": rows, "cells": results}, indent=1))
+
+
+def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
+    """Success rate (mountain car) or return (racing) against episodes, log axis."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    key = "success" if task == "mountain-car" else "return"
+    figure, axis = plt.subplots(figsize=(6, 4), dpi=120)
+    rows = summarise(results)
+    for agent in sorted({r["agent"] for r in rows}):
+        mine = [r for r in rows if r["agent"] == agent]
+        budgets = [r["budget"] for r in mine]
+        mean = np.array([r[f"{key}_mean"] for r in mine])
+        spread = np.array([r[f"{key}_std"] for r in mine])
+        axis.plot(budgets, mean, marker="o", label=agent)
+        axis.fill_between(budgets, mean - spread, mean + spread, alpha=0.2)
+    axis.set_xscale("log")
+    if key == "success":
+        axis.set_ylim(-0.05, 1.05)
+    axis.set_xlabel("training episodes")
+    axis.set_ylabel("success rate" if key == "success" else "mean return")
+    axis.set_title(f"sample efficiency, {task} (mean and spread over seeds)")
+    axis.legend()
+    figure.tight_layout()
+    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
+    os.close(handle)
+    figure.savefig(temporary)
+    plt.close(figure)
+    os.replace(temporary, path)
