@@ -34,26 +34,13 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-FAULT_ENV = "TESTBED_FAULT"  # "<point>:<n>": SIGKILL this process the n-th time <point> is reached
+from testbed.faults import FAULT_ENV, fault_point  # noqa: F401  (re-exported for tests)
+
 FAULT_POINTS = ("mid-episode", "episode-write", "index-write", "metadata-write")
-_fault_counts: dict[str, int] = {}
 
 
 class DatasetError(ValueError):
     """A dataset request or folder is not usable; the message says why and what to do."""
-
-
-def fault_point(name: str) -> None:
-    """Kill the process here when TESTBED_FAULT asks for it: how crash-safety is tested."""
-    request = os.environ.get(FAULT_ENV)
-    if not request:
-        return
-    point, _, count = request.partition(":")
-    if point != name:
-        return
-    _fault_counts[name] = _fault_counts.get(name, 0) + 1
-    if _fault_counts[name] >= int(count or 1):
-        os.kill(os.getpid(), signal.SIGKILL)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -172,16 +159,32 @@ def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool)
     """Write one episode as its own Minari storage in staging, then rename it into place."""
     from minari.dataset.minari_storage import MinariStorage
 
+    _check_free_space(directory, buffer)
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f"{index:06d}-", dir=directory / "staging"))
     try:
         storage = MinariStorage.new(staging / "shard", *spaces, jpeg_encoding=jpeg)
-        storage.update_episodes([buffer])
+        try:
+            storage.update_episodes([buffer])
+        except OSError as error:  # HDF5 reports a full disk as a failed driver write
+            raise DatasetError(f"cannot write episode {index} to {directory}: {error}; "
+                               "free some space and rerun with --resume") from None
         fault_point("episode-write")
         target = _shard_dir(directory, index)
         if not target.exists():  # else a previous run finished it after all: keep that one
             os.replace(staging / "shard", target)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _check_free_space(directory: pathlib.Path, buffer) -> None:
+    """Refuse an episode the disk cannot hold (HDF5 can crash on a full disk mid-write)."""
+    needed = 2 * sum(np.asarray(part).nbytes for part in (
+        buffer.observations, buffer.actions, buffer.rewards)) + (1 << 20)
+    free = shutil.disk_usage(directory).free
+    if free < needed:
+        raise DatasetError(f"no space left on the device of {directory}: {free / 1e6:.1f} MB "
+                           f"free, the next episode needs about {needed / 1e6:.1f} MB; free "
+                           "some space and rerun with --resume (finished episodes are kept)")
 
 
 def record_episode(request: GenerationRequest, index: int,

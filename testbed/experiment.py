@@ -23,6 +23,8 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 import gymnasium as gym
 import numpy as np
 
+from testbed.faults import fault_point
+
 TASKS = {"mountain-car": "testbed/MountainCar-v0", "racing": "testbed/RacingDiscrete-v0"}
 
 
@@ -207,6 +209,7 @@ def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     with os.fdopen(handle, "w") as file:
         json.dump(result, file, indent=1)
     os.replace(temporary, path)
+    fault_point("experiment-cell")
     return result
 
 

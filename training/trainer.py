@@ -21,6 +21,7 @@ from collections.abc import Callable
 import gymnasium as gym
 import torch
 
+from testbed.faults import fault_point
 from training.data import SequenceDataset
 from training.model import LossOptions, ModelConfig, StateSpaceModel, free_energy
 
@@ -320,6 +321,7 @@ def train(
             window_start, window_steps = time.perf_counter(), 0
         if bar:
             bar.update(1)
+        fault_point("train-step")
         if step % train_config.checkpoint_every == 0:
             checkpoint()
         if train_config.snapshot_every and step % train_config.snapshot_every == 0:
