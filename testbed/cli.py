@@ -253,6 +253,11 @@ def cmd_train(args) -> None:
     print(f"trained {result['step']} steps: loss {result.get('loss', float('nan')):.3f} "
           f"(KL {result.get('kl', float('nan')):.3f}, NLL {result.get('nll', float('nan')):.3f}); "
           f"run in {pathlib.Path(args.out).resolve()}")
+    from viz.plots import training_curves
+
+    metrics = pathlib.Path(args.out) / "metrics.jsonl"
+    if metrics.is_file() and metrics.read_text().strip():
+        print(f"wrote {training_curves(metrics, pathlib.Path(args.out) / 'training.png')}")
 
 
 def cmd_evaluate_model(args) -> None:
@@ -350,6 +355,13 @@ def cmd_run(args) -> None:
                 bar.clear()
                 print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")
                 print(planning.explain(agent.last_plan, labels))
+                from viz.plots import policy_bars
+
+                bars = policy_bars(agent.last_plan, labels,
+                                   pathlib.Path(args.model) / f"first-decision-rho{args.rho:g}.png",
+                                   f"first decision, K={args.K} D={args.D} N={args.N} "
+                                   f"rho={args.rho:g}")
+                print(f"wrote {bars}")
             observation, reward, terminated, truncated, info = env.step(action)
             if frames is not None:
                 frames.append(env.render())
@@ -368,7 +380,13 @@ def cmd_run(args) -> None:
     bar.close()
     if recorder is not None:
         recorder.close()
-        print(f"wrote the Rerun recording {args.rrd}" if args.rrd else "streamed to Rerun")
+        if args.rrd or args.spawn or args.connect:
+            print(f"wrote the Rerun recording {args.rrd}" if args.rrd else "streamed to Rerun")
+        if args.strip:
+            from viz.video import write_video
+
+            write_video(recorder.strips, args.strip, env.metadata["render_fps"])
+            print(f"wrote {pathlib.Path(args.strip).resolve()} (real | reconstructed | imagined)")
     summary = {"env_id": env_id, "episodes": args.episodes,
                "success_rate": float(np.mean([r["success"] for r in results])),
                "mean_return": float(np.mean([r["return"] for r in results])),
@@ -384,13 +402,17 @@ def cmd_run(args) -> None:
 
 
 def _recorder(args, model, labels):
-    """A Rerun logger for ``--rrd``, ``--spawn`` or ``--connect``; None without them."""
-    if not (args.rrd or args.spawn or args.connect):
+    """A logger for ``--rrd``, ``--spawn``, ``--connect`` or ``--strip``; None without them."""
+    if not (args.rrd or args.spawn or args.connect or args.strip):
         return None
     from viz.recording import RunRecorder
 
-    return RunRecorder(model, labels, path=args.rrd, spawn=args.spawn, connect=args.connect,
-                       plan_every=args.plan_every, application=f"aif-testbed run {args.env_id}")
+    try:
+        return RunRecorder(model, labels, path=args.rrd, spawn=args.spawn, connect=args.connect,
+                           plan_every=args.plan_every, keep_strips=bool(args.strip),
+                           application=f"aif-testbed run {args.env_id}")
+    except ValueError as error:
+        raise CommandError(f"--strip: {error}") from error
 
 
 def cmd_experiment(args) -> None:
@@ -605,6 +627,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
     sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
+    sub.add_argument("--strip", help="FILE.gif or .mp4 of real | reconstructed | imagined "
+                                     "(pixel models; all episodes)")
     sub.add_argument("--rrd", help="write a Rerun recording here (headless)")
     sub.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
     sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")

@@ -130,8 +130,23 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     summary = json.loads((run / "run-summary.json").read_text())
     assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0
     assert (run / "preference.json").is_file()
+    assert (run / "training.png").stat().st_size > 1000  # written by train
+    assert (run / "first-decision-rho0.1.png").stat().st_size > 1000  # by --explain
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--strip",
+                 str(tmp_path / "s.gif")]) == 2
+    assert "need a pixel model" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--rho", "0"]) == 2
     assert "rho must be" in capsys.readouterr().err
+
+
+def _debug_run(tmp_path, mode: str, episodes: int, steps: int):
+    """A dataset and a ``debug`` model of mountain car in ``mode``: (data, run)."""
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", str(episodes),
+                 "--max-steps", str(steps), "--obs-mode", mode, "--out", str(data)]) == 0
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 0
+    return data, run
 
 
 def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeypatch):
@@ -140,11 +155,8 @@ def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeyp
     from rerun.chunk import RrdReader
 
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
-    data, run, rrd = tmp_path / "data", tmp_path / "run", tmp_path / "run.rrd"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "4", "--max-steps", "30",
-                 "--obs-mode", "state", "--out", str(data)]) == 0
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
-                 "--preset", "debug"]) == 0
+    _, run = _debug_run(tmp_path, "state", 4, 30)
+    rrd = tmp_path / "run.rrd"
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
                  "--K", "3", "--D", "2", "--N", "8", "--rrd", str(rrd), "--plan-every", "5"]) == 0
     rows = Counter()
@@ -191,3 +203,14 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert (out / "agent.rrd").stat().st_size > 0 and (out / "model" / "preference.json").is_file()
     assert main(["demo", "--out", str(out)]) == 2  # an existing demo is not overwritten
     assert "--overwrite" in capsys.readouterr().err
+
+
+def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):
+    _, run = _debug_run(tmp_path, "pixels", 3, 20)
+    strip = tmp_path / "strip.gif"
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "2", "--strip", str(strip)]) == 0
+    frames = iio.imread(strip)
+    steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
+    size = json.loads((run / "config.json").read_text())["model"]["image_size"]
+    assert frames.shape[:3] == (steps, size, 3 * size + 4)

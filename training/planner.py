@@ -221,23 +221,27 @@ def discrete_policies(action_size: int) -> torch.Tensor:
     return torch.eye(action_size)
 
 
-def explain(plan: Plan, labels: list[str]) -> str:
-    """The table of every leaf policy's risk, ambiguity and G (figures 6 and 7 in numbers)."""
-    depth = len(plan.levels)
-    count = len(labels)
-    rows = [f"{'policy':<{6 * depth + 4}} {'risk':>10} {'ambiguity':>10} {'G':>10}"]
-    leaves = plan.levels[-1]["G"].shape[0]
-    for leaf in range(leaves):
+def leaf_summaries(plan: Plan, labels: list[str]) -> list[tuple[str, float, float]]:
+    """(policy path such as ``0-1-1``, summed risk, summed ambiguity) of every leaf."""
+    depth, count = len(plan.levels), len(labels)
+    leaves = []
+    for leaf in range(plan.levels[-1]["G"].shape[0]):
         path, risk, ambiguity = [], 0.0, 0.0
         for level in range(depth):
             index = leaf // count ** (depth - 1 - level)
             path.append(labels[index % count])
             risk += float(plan.levels[level]["risk"][index].sum())
             ambiguity += float(plan.levels[level]["ambiguity"][index].sum())
-        rows.append(
-            f"{'-'.join(path):<{6 * depth + 4}} {risk:>10.2f} {ambiguity:>10.2f} "
-            f"{risk + ambiguity:>10.2f}"
-        )
+        leaves.append(("-".join(path), risk, ambiguity))
+    return leaves
+
+
+def explain(plan: Plan, labels: list[str]) -> str:
+    """The table of every leaf policy's risk, ambiguity and G (figures 6 and 7 in numbers)."""
+    width = 6 * len(plan.levels) + 4
+    rows = [f"{'policy':<{width}} {'risk':>10} {'ambiguity':>10} {'G':>10}"]
+    for name, risk, ambiguity in leaf_summaries(plan, labels):
+        rows.append(f"{name:<{width}} {risk:>10.2f} {ambiguity:>10.2f} {risk + ambiguity:>10.2f}")
     rows.append(
         "root G: "
         + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))

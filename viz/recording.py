@@ -27,6 +27,7 @@ import torch
 
 from training.model import Gaussian, StateSpaceModel
 from training.planner import Plan
+from viz.video import strip as _strip
 
 JPEG_QUALITY = 85
 
@@ -66,51 +67,65 @@ class RunRecorder:
     def __init__(self, model: StateSpaceModel, policy_labels: list[str], *,
                  path: str | pathlib.Path | None = None, spawn: bool = False,
                  connect: str | None = None, plan_every: int = 10,
-                 application: str = "aif-testbed"):
+                 application: str = "aif-testbed", keep_strips: bool = False):
         if plan_every < 1:
             raise ValueError(f"plan_every must be >= 1, got {plan_every}")
-        if sum(bool(x) for x in (path, spawn, connect)) != 1:
-            raise ValueError("give exactly one of path, spawn or connect")
+        if sum(bool(x) for x in (path, spawn, connect)) > 1:
+            raise ValueError("give at most one of path, spawn or connect")
         self.model, self.labels, self.plan_every = model, policy_labels, plan_every
         self.images = bool(getattr(model, "is_image", False))
-        self.stream = rr.RecordingStream(application, make_default=False)
+        if keep_strips and not self.images:
+            raise ValueError("real | reconstructed | imagined strips need a pixel model")
+        #: (H, 3W, 3) frames of real | reconstructed | imagined, one a step, when kept
+        self.strips: list[np.ndarray] | None = [] if keep_strips else None
+        self.stream = None
+        if path or spawn or connect:
+            self.stream = rr.RecordingStream(application, make_default=False)
         if path:
             path = pathlib.Path(path)
             path.parent.mkdir(parents=True, exist_ok=True)
             self.stream.save(str(path), default_blueprint=blueprint(self.images))
         elif spawn:
             self.stream.spawn(default_blueprint=blueprint(self.images))
-        else:
+        elif connect:
             self.stream.connect_grpc(connect, default_blueprint=blueprint(self.images))
         self.step = 0
         self._imagined: torch.Tensor | None = None
         self._decisions = 0
         self._scene_geoms: list[tuple[int, str]] = []
 
+    def _log(self, *args, **kwargs) -> None:
+        if self.stream is not None:
+            self.stream.log(*args, **kwargs)
+
+    def _set_time(self, *args, **kwargs) -> None:
+        if self.stream is not None:
+            self.stream.set_time(*args, **kwargs)
+
     # ----- timeline -------------------------------------------------------------------------
     def begin_episode(self, episode: int) -> None:
         self._imagined = None
-        self.stream.set_time("episode", sequence=episode)
+        self._set_time("episode", sequence=episode)
 
     def _tick(self) -> None:
-        self.stream.set_time("step", sequence=self.step)
+        self._set_time("step", sequence=self.step)
 
     # ----- observations and beliefs -------------------------------------------------------------
     def _log_observation(self, path: str, mean: torch.Tensor, std: torch.Tensor | None = None):
         if self.images:
-            self.stream.log(path, rr.Image(_image(mean)).compress(jpeg_quality=JPEG_QUALITY))
+            self._log(path, rr.Image(_image(mean)).compress(jpeg_quality=JPEG_QUALITY))
             return
         for index, value in enumerate(mean.reshape(-1).tolist()):
-            self.stream.log(f"{path}/mean/{index}", rr.Scalars(value))
+            self._log(f"{path}/mean/{index}", rr.Scalars(value))
             if std is not None:
                 sigma = float(std.reshape(-1)[index])
-                self.stream.log(f"{path}/upper/{index}", rr.Scalars(value + sigma))
-                self.stream.log(f"{path}/lower/{index}", rr.Scalars(value - sigma))
+                self._log(f"{path}/upper/{index}", rr.Scalars(value + sigma))
+                self._log(f"{path}/lower/{index}", rr.Scalars(value - sigma))
 
     def _log_gaussian(self, path: str, distribution: Gaussian) -> None:
         for name, values in (("mean", distribution.mean), ("std", distribution.std)):
             for index, value in enumerate(values.reshape(-1).tolist()):
-                self.stream.log(f"{path}/{name}/{index}", rr.Scalars(value))
+                self._log(f"{path}/{name}/{index}", rr.Scalars(value))
 
     @torch.no_grad()
     def log_step(self, observation, agent) -> None:
@@ -129,7 +144,7 @@ class RunRecorder:
             kl = torch.distributions.kl_divergence(
                 torch.distributions.Normal(summary.mean, summary.std),
                 torch.distributions.Normal(prior.mean, prior.std)).sum()
-            self.stream.log("belief/kl", rr.Scalars(float(kl)))
+            self._log("belief/kl", rr.Scalars(float(kl)))
         decoded = model.decode(agent.belief)
         self._log_observation("posterior/observation", decoded.mean.mean(0),
                               decoded.mean.std(0) if not self.images else None)
@@ -138,6 +153,9 @@ class RunRecorder:
         imagined = model.decode(self._imagined)
         self._log_observation("imagined/observation", imagined.mean.mean(0),
                               imagined.mean.std(0) if not self.images else None)
+        if self.strips is not None:
+            self.strips.append(_strip(_image(prepared), _image(decoded.mean.mean(0)),
+                                      _image(imagined.mean.mean(0))))
         self._imagined = model.transition(
             self._imagined, agent.previous_action.expand(len(self._imagined), -1)).sample()
         if self._decisions % self.plan_every == 0 and agent.last_plan is not None:
@@ -150,12 +168,12 @@ class RunRecorder:
         root = plan.levels[0]
         risk = root["risk"].sum(1).tolist()
         ambiguity = root["ambiguity"].sum(1).tolist()
-        self.stream.log("plan/G", rr.BarChart(plan.G.tolist()))
-        self.stream.log("plan/risk", rr.BarChart(risk))
-        self.stream.log("plan/ambiguity", rr.BarChart(ambiguity))
+        self._log("plan/G", rr.BarChart(plan.G.tolist()))
+        self._log("plan/risk", rr.BarChart(risk))
+        self._log("plan/ambiguity", rr.BarChart(ambiguity))
         for label, value in zip(self.labels, plan.G.tolist(), strict=True):
-            self.stream.log(f"plan/G/{label}", rr.Scalars(value))
-        self.stream.log("plan/chosen", rr.TextLog(f"policy {self.labels[plan.action_index]}"))
+            self._log(f"plan/G/{label}", rr.Scalars(value))
+        self._log("plan/chosen", rr.TextLog(f"policy {self.labels[plan.action_index]}"))
         ids, names, edges = ["root"], ["belief"], []
         count = len(self.labels)
         for depth, level in enumerate(plan.levels):
@@ -165,11 +183,11 @@ class RunRecorder:
                 ids.append(node)
                 names.append(f"{'-'.join(path)}\nG={value:.1f}")
                 edges.append(("root" if depth == 0 else f"d{depth - 1}b{branch // count}", node))
-        self.stream.log("plan/tree", rr.GraphNodes(ids, labels=names),
+        self._log("plan/tree", rr.GraphNodes(ids, labels=names),
                         rr.GraphEdges(edges, graph_type="directed"))
         if self.images:
             for label, image in zip(self.labels, root["observation_means"][:, -1], strict=True):
-                self.stream.log(f"plan/imagined/{label}",
+                self._log(f"plan/imagined/{label}",
                                 rr.Image(_image(image)).compress(jpeg_quality=JPEG_QUALITY))
 
     @torch.no_grad()
@@ -177,26 +195,29 @@ class RunRecorder:
         decoded = self.model.decode(preference.mean[None])
         mean = decoded.mean[0]
         if self.images:
-            self.stream.log("preference/observation", rr.Image(_image(mean)), static=True)
+            self._log("preference/observation", rr.Image(_image(mean)), static=True)
         else:
             for index, value in enumerate(mean.reshape(-1).tolist()):
-                self.stream.log(f"preference/observation/mean/{index}", rr.Scalars(value),
+                self._log(f"preference/observation/mean/{index}", rr.Scalars(value),
                                 static=True)
 
     # ----- the MuJoCo scene -----------------------------------------------------------------------
     def log_scene(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         """Geoms in 3D: shapes once (static), poses of the moving ones every call."""
+        if self.stream is None:
+            return
         if not self._scene_geoms:
             self._scene_geoms = _log_geometry(self.stream, model)
         self._tick()
         for geom, path in self._scene_geoms:
             if model.geom_bodyid[geom] != 0:
-                self.stream.log(path, rr.Transform3D(translation=data.geom_xpos[geom],
+                self._log(path, rr.Transform3D(translation=data.geom_xpos[geom],
                                                      mat3x3=data.geom_xmat[geom].reshape(3, 3)))
 
     def close(self) -> None:
-        self.stream.flush()
-        self.stream.disconnect()
+        if self.stream is not None:
+            self.stream.flush()
+            self.stream.disconnect()
 
 
 def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:

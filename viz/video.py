@@ -40,3 +40,15 @@ def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:
         if os.path.exists(temporary):
             os.unlink(temporary)
     return path
+
+
+def strip(*frames: np.ndarray, gap: int = 2) -> np.ndarray:
+    """Frames of one height side by side (real | reconstructed | imagined), white gaps."""
+    height = frames[0].shape[0]
+    spacer = np.full((height, gap, 3), 255, np.uint8)
+    parts = []
+    for index, frame in enumerate(frames):
+        if frame.shape[0] != height:
+            raise ValueError(f"strip frames must share a height, got {[f.shape for f in frames]}")
+        parts += [frame] if index == 0 else [spacer, frame]
+    return np.concatenate(parts, axis=1)
