@@ -239,12 +239,13 @@ class WarehouseEnv(MujocoEnv):
 
     Actions: ``Box`` of (linear m/s, angular rad/s) held for 0.1 s, or
     ``action_set="paper"`` (``Discrete(3)``: straight, left, right; :data:`PAPER_ACTIONS`).
-    Observations: ``pixels`` (the robot's forward camera, 64x64 by default) or
-    ``state``. ``reward="centred"`` pays for moving while centred in an aisle, for
-    baselines. :meth:`push` shoves the robot mid-episode.
+    Observations: ``pixels`` (the robot's forward camera, 64x64 by default), ``rgbd``
+    (a dict of those pixels and ``depth`` in metres) or ``state``. ``reward="centred"``
+    pays for moving while centred in an aisle, for baselines. :meth:`push` shoves the robot
+    mid-episode.
     """
 
-    observation_modes = (PIXELS, "state")
+    observation_modes = (PIXELS, "state", "rgbd")
     observation_camera = "robot/eye"
     render_camera = "overview"
     STATE_FIELDS = ("x", "y", "cos_yaw", "sin_yaw", "forward_speed", "yaw_rate",
@@ -274,9 +275,15 @@ class WarehouseEnv(MujocoEnv):
 
     # ----- the task's hooks ---------------------------------------------------------
     def _task_observation_space(self, mode):
+        if mode == "rgbd":  # the paper's camera was RGB-D (it did not use the depth)
+            return gym.spaces.Dict({
+                "pixels": self._pixel_space(),
+                "depth": gym.spaces.Box(0.0, np.inf, self.image_size, dtype=np.float32)})
         return gym.spaces.Box(-np.inf, np.inf, (len(self.STATE_FIELDS),), dtype=np.float32)
 
     def _task_observation(self, mode):
+        if mode == "rgbd":
+            return {"pixels": self.render_observation(), "depth": self.render_depth()}
         x, y, yaw = self.physics.pose()
         forward, _, yaw_rate = self.physics.planar_velocity()
         _, offset = self.layout.aisle_of(x, y)

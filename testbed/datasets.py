@@ -36,6 +36,7 @@ import numpy as np
 
 from testbed.faults import FAULT_ENV, fault_point  # noqa: F401  (re-exported for tests)
 
+DATASET_FORMAT_VERSION = 1  # in metadata.json under "testbed"; datasets without it are read as 1
 FAULT_POINTS = ("mid-episode", "episode-write", "index-write", "metadata-write")
 
 
@@ -286,6 +287,7 @@ def _base_metadata(request: GenerationRequest) -> dict:
         "action_space": serialize_space(env.action_space),
         "algorithm_name": f"testbed {request.policy} policy",
         "testbed": {
+            "format_version": DATASET_FORMAT_VERSION,
             "request": request.to_json(),
             "package_version": testbed.__version__,
             "renderer": _renderer_string(request),
@@ -467,6 +469,11 @@ def open_dataset(directory):
     for key in ("dataset_id", "minari_version", "total_episodes", "observation_space"):
         if key not in metadata:
             raise DatasetError(f"{directory}/metadata.json lacks {key!r}: not a Minari dataset")
+    found = metadata.get("testbed", {}).get("format_version", DATASET_FORMAT_VERSION)
+    if found != DATASET_FORMAT_VERSION:
+        raise DatasetError(f"{directory} is a testbed dataset of format {found!r}; this version "
+                           f"reads format {DATASET_FORMAT_VERSION}: regenerate it with "
+                           "testbed generate")
     try:
         dataset = minari.MinariDataset(directory)
         if dataset.total_episodes:

@@ -62,6 +62,7 @@ class MujocoEnv(gym.Env):
         self.render_quality = render_quality
         self._observation_renderer: CameraRenderer | None = None
         self._video_renderer: CameraRenderer | None = None
+        self._depth_renderer: CameraRenderer | None = None
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
         self.observation_space = (self._pixel_space() if obs_mode == PIXELS
                                   else self._task_observation_space(obs_mode))
@@ -121,10 +122,9 @@ class MujocoEnv(gym.Env):
         return self._video_renderer.render(self.physics.data)
 
     def close(self):
-        for renderer in (self._observation_renderer, self._video_renderer):
-            if renderer is not None:
-                renderer.close()
-        self._observation_renderer = self._video_renderer = None
+        for renderer in self.renderers():
+            renderer.close()
+        self._observation_renderer = self._video_renderer = self._depth_renderer = None
 
     # ----- shared machinery ----------------------------------------------------------
     def _pixel_space(self) -> gym.spaces.Box:
@@ -139,9 +139,19 @@ class MujocoEnv(gym.Env):
         self._task_before_render()
         return self._observation_renderer.render(self.physics.data)
 
+    def render_depth(self) -> np.ndarray:
+        """The observation camera's depth image at ``image_size``: (H, W) float32 metres."""
+        if self._depth_renderer is None:
+            height, width = self.image_size
+            self._depth_renderer = CameraRenderer(self.physics.model, height, width, "fast",
+                                                  self.observation_camera, depth=True)
+        self._task_before_render()
+        return self._depth_renderer.render(self.physics.data)
+
     def renderers(self) -> list[CameraRenderer]:
         """The GL renderers made so far (a task re-uploads meshes it rewrites to each)."""
-        return [r for r in (self._observation_renderer, self._video_renderer) if r is not None]
+        return [r for r in (self._observation_renderer, self._video_renderer,
+                            self._depth_renderer) if r is not None]
 
     def _observation(self) -> np.ndarray:
         if self.obs_mode == PIXELS:

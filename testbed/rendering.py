@@ -66,7 +66,7 @@ class CameraRenderer:
     """Draws one camera of one model at one size; created once, reused every frame."""
 
     def __init__(self, model: mujoco.MjModel, height: int, width: int, quality: str = "fast",
-                 camera: str | int = -1):
+                 camera: str | int = -1, depth: bool = False):
         if quality not in QUALITIES:
             raise ValueError(f"render quality must be one of {QUALITIES}, got {quality!r}")
         if height < 1 or width < 1:
@@ -95,6 +95,9 @@ class CameraRenderer:
              model.vis.quality.shadowsize, model.vis.quality.offsamples) = saved
         if _gl_info is None:
             _gl_info = _read_gl_info()
+        self.depth = depth
+        if depth:  # frames are then (H, W) float32 distances from the camera, in metres
+            self._renderer.enable_depth_rendering()
         flags = self._renderer.scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = not fast
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = not fast
@@ -105,6 +108,8 @@ class CameraRenderer:
         if self._renderer is None:
             raise RuntimeError("render() called after close()")
         self._renderer.update_scene(data, camera=self._camera)
+        if self.depth:
+            return self._renderer.render().astype(np.float32)
         if out is None:
             out = np.empty((self.height, self.width, 3), dtype=np.uint8)
         return self._renderer.render(out=out)

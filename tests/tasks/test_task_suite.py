@@ -14,13 +14,15 @@ IDS = [f"{env_id.split('/')[1]}-{mode}" for env_id, mode in CASES]
 
 
 def _rollout(env_id, mode, seed, steps=40):
+    """Observations flattened to arrays (dict observations too), and infos."""
     env = gym.make(env_id, obs_mode=mode)
     env.action_space.seed(seed)
+    flat = lambda o: gym.spaces.utils.flatten(env.observation_space, o)  # noqa: E731
     observation, _ = env.reset(seed=seed)
-    observations, infos = [observation], []
+    observations, infos = [flat(observation)], []
     for _ in range(steps):
         observation, _, terminated, truncated, info = env.step(env.action_space.sample())
-        observations.append(observation)
+        observations.append(flat(observation))
         infos.append(info)
         if terminated or truncated:
             break
@@ -49,7 +51,8 @@ def test_observations_inside_space_and_finite(env_id, mode):
     env = gym.make(env_id, obs_mode=mode)
     observations, infos = _rollout(env_id, mode, seed=3)
     for observation in observations:
-        assert env.observation_space.contains(observation)
+        assert env.observation_space.contains(
+            gym.spaces.utils.unflatten(env.observation_space, observation))
         assert np.all(np.isfinite(observation))
     assert all("success" in info for info in infos)
 

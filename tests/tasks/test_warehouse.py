@@ -115,3 +115,43 @@ def test_discrete_mode_and_bad_settings():
         WarehouseEnv("state", reward="money")
     with pytest.raises(ValueError, match="is outside Box"):
         WarehouseEnv("state").step(np.array([0.1, MAX_ANGULAR * 2], np.float32))
+
+
+def test_views_are_distinct_enough_to_tell_where_the_robot_is():
+    """Nearest-frame retrieval: frames of a noisy drive, matched against a clean drive of the
+    same aisles, mostly come from within 1 m (issue 4 asks for this figure)."""
+    env = WarehouseEnv("pixels")
+    env.reset(seed=0)
+    database, database_xy, queries, query_xy = [], [], [], []
+    for aisle in range(env.layout.aisles):
+        for noisy in (False, True):
+            env.reset(seed=0, options={"aisle": aisle})
+            rng = np.random.default_rng(aisle)
+            for step in range(120):
+                observation, _, _, _, info = env.step(
+                    env.expert_action(noise=0.15 if noisy else 0.0, rng=rng))
+                if not noisy:
+                    database.append(observation.ravel().astype(np.float32))
+                    database_xy.append((info["x"], info["y"]))
+                elif step % 10 == 5:
+                    queries.append(observation.ravel().astype(np.float32))
+                    query_xy.append((info["x"], info["y"]))
+    database, queries = np.stack(database), np.stack(queries)
+    distance = (queries**2).sum(1)[:, None] - 2 * queries @ database.T + (database**2).sum(1)
+    nearest = np.asarray(database_xy)[distance.argmin(1)]
+    within = np.linalg.norm(nearest - np.asarray(query_xy), axis=1) < 1.0
+    print(f"nearest-frame retrieval within 1 m: {within.mean():.2f} of {len(within)}")
+    assert within.mean() >= 0.6
+
+
+def test_rgbd_gives_depth_in_metres_matching_the_aisle_ahead():
+    env = WarehouseEnv("rgbd", image_size=32)
+    observation, _ = env.reset(seed=0)
+    assert env.observation_space.contains(observation)
+    depth = observation["depth"]
+    x, _, yaw = env.physics.pose()
+    wall = env.layout.walls[1] if np.cos(yaw) > 0 else env.layout.walls[0]
+    ahead = abs(wall - x) - 0.24  # the camera sits 0.24 m ahead of the base centre
+    centre = float(np.median(depth[14:18, 14:18]))  # straight down the aisle: the end wall
+    assert centre == pytest.approx(ahead, rel=0.1)
+    assert depth[-1].mean() < centre  # the floor in front is nearer

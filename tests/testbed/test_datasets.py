@@ -196,6 +196,13 @@ def test_corrupted_and_truncated_datasets_are_reported(reference, tmp_path, caps
     shutil.rmtree(truncated / "episodes" / "000004")
     with pytest.raises(datasets.DatasetError, match="cannot be read|truncated"):
         datasets.summarize(truncated)
+    future = tmp_path / "future"
+    shutil.copytree(reference, future)
+    metadata = json.loads((future / "metadata.json").read_text())
+    metadata["testbed"]["format_version"] = 99
+    (future / "metadata.json").write_text(json.dumps(metadata))
+    assert main(["dataset", "info", str(future)]) == 2
+    assert "of format 99; this version reads format 1" in capsys.readouterr().err
 
 
 def test_dataset_info_and_render(reference, tmp_path, capsys):
