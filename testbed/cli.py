@@ -421,7 +421,8 @@ def cmd_experiment(args) -> None:
 
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
-                       ray_address=args.ray)
+                       ray_address=args.ray,
+                       agents=args.agents.split(",") if args.agents else None)
     except ValueError as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
@@ -647,6 +648,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                      help="run the cells on Ray (no address: a local instance)")
     sub.add_argument("--out", required=True, help="experiment folder (finished cells are kept)")
+    sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
     sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",

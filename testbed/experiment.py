@@ -225,8 +225,9 @@ def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
 
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
-        progress=print) -> list[dict]:
-    """Run every missing cell, then write the tables and the figure; returns all results."""
+        progress=print, agents: list[str] | None = None) -> list[dict]:
+    """Run every missing cell (of ``agents`` only, if given), then write the tables and the
+    figure; returns all results. Two runs may share ``out``: cells are written atomically."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -242,12 +243,17 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
             raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
                              "experiment; use another --out")
     manifest_path.write_text(json.dumps(manifest, indent=1))
+    unknown = set(agents or ()) - set(protocol.agents)
+    if unknown:
+        raise ValueError(f"unknown agents {sorted(unknown)}; {task} has {list(protocol.agents)}")
     todo = [c for c in cells_for(task, protocol, seeds)
-            if not (out / "cells" / f"{c.name}.json").is_file()]
+            if not (out / "cells" / f"{c.name}.json").is_file()
+            and (not agents or c.agent in agents)]
     todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
     # is a whole low-budget column
-    progress(f"{len(todo)} cells to run, {len(cells_for(task, protocol, seeds)) - len(todo)} "
-             f"already done in {out / 'cells'}")
+    done = sum((out / "cells" / f"{c.name}.json").is_file()
+               for c in cells_for(task, protocol, seeds))
+    progress(f"{len(todo)} cells to run, {done} already done in {out / 'cells'}")
     if ray_address is not None:
         import ray
 

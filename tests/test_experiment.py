@@ -38,3 +38,6 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
     assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
                  "--out", str(out)]) == 2
     assert "holds a racing smoke experiment" in capsys.readouterr().err
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
+                 "--agents", "dqn-cnn", "--out", str(tmp_path / "other")]) == 2
+    assert "unknown agents ['dqn-cnn']" in capsys.readouterr().err
