@@ -245,6 +245,8 @@ def cmd_train(args) -> None:
         if getattr(args, name) is not None:
             setattr(train_config, name, getattr(args, name))
     train_config.snapshot_every = args.snapshot_every
+    if args.recurrent_size is not None:
+        model_config.recurrent_size = args.recurrent_size
     try:
         result = trainer.train(args.data, args.out, model_config, train_config,
                                resume=args.resume, progress=True)
@@ -313,7 +315,7 @@ def cmd_run(args) -> None:
         model = load_model(args.model, env.observation_space, env.action_space)
     except CheckpointError as error:
         raise CommandError(str(error)) from error
-    state_size = model.config.state_size
+    state_size = model.state_dim
     if args.preference:
         try:
             preference = agents.load_preference(args.preference, state_size)
@@ -592,6 +594,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
     sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
     sub.add_argument("--sequence-length", type=_positive, help="override the preset's length")
+    sub.add_argument("--recurrent-size", type=_positive, metavar="H",
+                     help="an LSTM transition of H units (the paper's warehouse model)")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
     sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                      help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")

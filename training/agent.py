@@ -107,7 +107,7 @@ class ActiveInferenceAgent:
         samples = self.config.samples
         first = self.belief is None
         if first:
-            self.belief = torch.zeros(samples, self.model.config.state_size)
+            self.belief = torch.zeros(samples, self.model.state_dim)
         prepared = self.model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])
         actions = self.previous_action.expand(samples, -1)
         self.last_prior = None if first else self.model.transition(self.belief, actions)

@@ -43,6 +43,10 @@ class ModelConfig:
     decoder_channels: tuple[int, ...] = (128, 64, 32, 16, 8)
     encoder_hidden: int = 128  # table A1's linear layer after the concat
     learn_pixel_std: bool = False
+    # > 0: the transition is an LSTM cell of this many units (the paper's warehouse model).
+    # Its memory (h, c) rides in the state vector after the stochastic part, deterministic,
+    # so every consumer still sees one Markov state of `StateSpaceModel.state_dim` numbers.
+    recurrent_size: int = 0
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -186,15 +190,27 @@ class StateSpaceModel(nn.Module):
         self.action_size = action_vector_size(action_space)
         self.action_space = action_space
         size = config.state_size
-        self.transition_net = mlp(size + self.action_size, config.hidden_size, config.hidden_layers)
+        recurrent = config.recurrent_size
+        if recurrent < 0:
+            raise ValueError(f"recurrent_size must be >= 0, got {recurrent}")
+        #: length of the state vector: the stochastic part, then an LSTM's (h, c) if any
+        self.state_dim = size + 2 * recurrent
+        if recurrent:
+            self.transition_cell = nn.LSTMCell(size + self.action_size, recurrent)
+            self.transition_net = mlp(recurrent, config.hidden_size, config.hidden_layers)
+        else:
+            self.transition_net = mlp(size + self.action_size, config.hidden_size,
+                                      config.hidden_layers)
         self.transition_head = GaussianHead(config.hidden_size, size, config.min_std)
+        size = self.state_dim  # what the posterior and likelihood read
         if self.is_image:
             self.encoder = ConvEncoder(config.encoder_channels, config.image_size)
             self.posterior_net = nn.Sequential(
                 nn.Linear(self.encoder.features + size + self.action_size, config.encoder_hidden),
                 nn.LeakyReLU(),
             )
-            self.posterior_head = GaussianHead(config.encoder_hidden, size, config.min_std)
+            self.posterior_head = GaussianHead(config.encoder_hidden, config.state_size,
+                                               config.min_std)
             self.decoder = ConvDecoder(size, config.decoder_channels, config.image_size)
             self.pixel_log_std = nn.Parameter(
                 torch.zeros(3, 1, 1), requires_grad=config.learn_pixel_std
@@ -204,7 +220,8 @@ class StateSpaceModel(nn.Module):
             self.posterior_net = mlp(
                 size + self.action_size + observation_size, config.hidden_size, config.hidden_layers
             )
-            self.posterior_head = GaussianHead(config.hidden_size, size, config.min_std)
+            self.posterior_head = GaussianHead(config.hidden_size, config.state_size,
+                                               config.min_std)
             self.likelihood_net = mlp(size, config.hidden_size, config.hidden_layers)
             self.likelihood_head = GaussianHead(
                 config.hidden_size, observation_size, config.min_std
@@ -225,8 +242,24 @@ class StateSpaceModel(nn.Module):
             images = F.interpolate(images, size=(self.config.image_size,) * 2, mode="area")
         return images
 
+    def _memory(self, state: torch.Tensor, action: torch.Tensor):
+        """The LSTM step: (h', c') from the stochastic part and (h, c) of ``state``."""
+        size, recurrent = self.config.state_size, self.config.recurrent_size
+        stochastic, h, c = state.split([size, recurrent, recurrent], -1)
+        return self.transition_cell(torch.cat([stochastic, action], -1), (h, c))
+
+    def _with_memory(self, stochastic: Gaussian, memory) -> Gaussian:
+        """Append the deterministic (h', c') to a Gaussian over the stochastic part."""
+        deterministic = torch.cat(memory, -1)
+        floor = torch.full_like(deterministic, self.config.min_std)
+        return Gaussian(torch.cat([stochastic.mean, deterministic], -1),
+                        torch.cat([stochastic.std, floor], -1))
+
     def transition(self, state: torch.Tensor, action: torch.Tensor) -> Gaussian:
-        return self.transition_head(self.transition_net(torch.cat([state, action], -1)))
+        if not self.config.recurrent_size:
+            return self.transition_head(self.transition_net(torch.cat([state, action], -1)))
+        memory = self._memory(state, action)
+        return self._with_memory(self.transition_head(self.transition_net(memory[0])), memory)
 
     def posterior(
         self, state: torch.Tensor, action: torch.Tensor, observation: torch.Tensor
@@ -236,7 +269,10 @@ class StateSpaceModel(nn.Module):
             features = torch.cat([self.encoder(observation), state, action], -1)
         else:
             features = torch.cat([state, action, observation], -1)
-        return self.posterior_head(self.posterior_net(features))
+        stochastic = self.posterior_head(self.posterior_net(features))
+        if not self.config.recurrent_size:
+            return stochastic
+        return self._with_memory(stochastic, self._memory(state, action))
 
     def likelihood(self, state: torch.Tensor) -> Gaussian:
         if self.is_image:
@@ -247,7 +283,7 @@ class StateSpaceModel(nn.Module):
     def initial_state(self, batch: int, device=None) -> tuple[torch.Tensor, torch.Tensor]:
         """The zero state and zero action that precede o_0 (figure 3)."""
         return (
-            torch.zeros(batch, self.config.state_size, device=device),
+            torch.zeros(batch, self.state_dim, device=device),
             torch.zeros(batch, self.action_size, device=device),
         )
 

@@ -99,7 +99,9 @@ class Planner:
                 f"policies must be a (P, action_size) tensor, got {tuple(policies.shape)}"
             )
         state_size = (
-            model.config.state_size if hasattr(model, "config") else preference.mean.shape[-1]
+            getattr(model, "state_dim", None)
+            or getattr(getattr(model, "config", None), "state_size", None)
+            or preference.mean.shape[-1]
         )
         if preference.mean.shape != (state_size,) or preference.std.shape != (state_size,):
             raise ValueError(

@@ -30,16 +30,21 @@ def _batch(directory, length, tmp_path, count=8):
     return data, {k: torch.stack([item[k] for item in items]) for k in items[0]}
 
 
-@pytest.mark.parametrize("kind", ["vector", "image"])
+@pytest.mark.parametrize("kind", ["vector", "image", "recurrent"])
 def test_gradients_reach_all_three_networks(kind, request, tmp_path):
+    recurrent = kind == "recurrent"
+    kind = "image" if recurrent else kind
     directory = request.getfixturevalue(f"{kind}_dataset")
     data, batch = _batch(directory, 5, tmp_path)
     model_config, _ = preset("debug", data.observation_space)
+    if recurrent:
+        model_config.recurrent_size = 8
     model = StateSpaceModel(data.observation_space, data.action_space, model_config)
     losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"])
     losses["loss"].backward()
     parts = {
-        "transition": ["transition_net", "transition_head"],
+        "transition": ["transition_net", "transition_head"]
+        + (["transition_cell"] if recurrent else []),
         "posterior": ["posterior_net", "posterior_head"] + (["encoder"] if kind == "image" else []),
         "likelihood": ["decoder"] if kind == "image" else ["likelihood_net", "likelihood_head"],
     }
@@ -141,3 +146,28 @@ def test_checkpoints_of_other_shapes_or_runs_are_refused(vector_dataset, image_d
         load_model(
             tmp_path / "bad", gym.spaces.Box(-1, 1, (1,), np.float32), gym.spaces.Discrete(2)
         )
+
+
+def test_lstm_transition_keeps_a_deterministic_memory_in_the_state():
+    space = gym.spaces.Box(-1, 1, (2,), np.float32)
+    config = ModelConfig(state_size=3, hidden_size=16, hidden_layers=1, recurrent_size=5)
+    model = StateSpaceModel(space, gym.spaces.Discrete(2), config)
+    assert model.state_dim == 3 + 2 * 5
+    torch.manual_seed(0)
+    rollout = model.observe(torch.randn(2, 6, 2), torch.eye(2)[torch.randint(2, (2, 6))])
+    prior, posterior = rollout["priors"][3], rollout["posteriors"][3]
+    # the memory (h, c) is the same in prior and posterior and carries no KL
+    torch.testing.assert_close(prior.mean[:, 3:], posterior.mean[:, 3:])
+    assert torch.all(prior.std[:, 3:] == config.min_std)
+    memory_kl = kl_divergence(Gaussian(posterior.mean[:, 3:], posterior.std[:, 3:]),
+                              Gaussian(prior.mean[:, 3:], prior.std[:, 3:]))
+    assert torch.allclose(memory_kl, torch.zeros(2), atol=1e-5)
+    # the memory depends on the past: two histories that end alike give different states
+    state = torch.zeros(1, model.state_dim)
+    left = model.transition(model.transition(state, torch.tensor([[1.0, 0.0]])).mean,
+                            torch.tensor([[0.0, 1.0]]))
+    right = model.transition(model.transition(state, torch.tensor([[0.0, 1.0]])).mean,
+                             torch.tensor([[0.0, 1.0]]))
+    assert not torch.allclose(left.mean[:, 3:], right.mean[:, 3:])
+    imagined = model.imagine(rollout["states"][:, -1], torch.zeros(2, 4, 2))
+    assert imagined["states"].shape == (2, 4, model.state_dim)
