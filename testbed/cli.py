@@ -247,11 +247,21 @@ def cmd_train(args) -> None:
     train_config.snapshot_every = args.snapshot_every
     if args.recurrent_size is not None:
         model_config.recurrent_size = args.recurrent_size
+    recorder = None
+    if args.rrd:
+        from training.data import SequenceDataset
+        from viz.recording import TrainRecorder
+
+        sequences = SequenceDataset(args.data, train_config.sequence_length)
+        recorder = TrainRecorder(args.rrd, sequences[0])
     try:
         result = trainer.train(args.data, args.out, model_config, train_config,
-                               resume=args.resume, progress=True)
+                               resume=args.resume, progress=True, logger=recorder)
     except (trainer.CheckpointError, ValueError) as error:
         raise CommandError(str(error)) from error
+    finally:
+        if recorder is not None:
+            recorder.close()
     print(f"trained {result['step']} steps: loss {result.get('loss', float('nan')):.3f} "
           f"(KL {result.get('kl', float('nan')):.3f}, NLL {result.get('nll', float('nan')):.3f}); "
           f"run in {pathlib.Path(args.out).resolve()}")
@@ -594,6 +604,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
     sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
     sub.add_argument("--sequence-length", type=_positive, help="override the preset's length")
+    sub.add_argument("--rrd", help="record losses and periodic reconstructions for Rerun")
     sub.add_argument("--recurrent-size", type=_positive, metavar="H",
                      help="an LSTM transition of H units (the paper's warehouse model)")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")

@@ -214,3 +214,23 @@ def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_pat
     steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
     size = json.loads((run / "config.json").read_text())["model"]["image_size"]
     assert frames.shape[:3] == (steps, size, 3 * size + 4)
+
+
+def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatch):
+    from collections import Counter
+
+    from rerun.chunk import RrdReader
+
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+    data = tmp_path / "data"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "3", "--max-steps", "20",
+                 "--obs-mode", "pixels", "--out", str(data)]) == 0
+    rrd = tmp_path / "train.rrd"
+    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out",
+                 str(tmp_path / "run"), "--preset", "debug", "--rrd", str(rrd)]) == 0
+    rows = Counter()
+    for chunk in RrdReader(rrd).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    logged = len((tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
+    assert rows["/train/loss"] == rows["/train/kl"] == logged
+    assert rows["/reconstruction/real"] == rows["/reconstruction/posterior"] == -(-logged // 5)

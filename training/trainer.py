@@ -202,10 +202,12 @@ def train(
     resume: bool = False,
     cache_root=None,
     device: str | None = None,
-    logger: Callable[[int, dict], None] | None = None,
+    logger: Callable[[int, dict, StateSpaceModel], None] | None = None,
     progress: bool = False,
 ) -> dict:
-    """Train (or continue) a model on the dataset in ``data_dir``; return the last metrics."""
+    """Train (or continue) a model on the dataset in ``data_dir``; return the last metrics.
+
+    ``logger(step, metrics, model)`` is called at every logged step (``log_every``)."""
     run_dir = pathlib.Path(run_dir)
     dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root)
     if len(dataset) == 0:
@@ -310,7 +312,7 @@ def train(
             with open(run_dir / METRICS, "a") as file:
                 file.write(json.dumps(last) + "\n")
             if logger:
-                logger(step, last)
+                logger(step, last, model)
             if bar:
                 bar.set_postfix(
                     loss=f"{last['loss']:.2f}",

@@ -265,3 +265,50 @@ def _log_geometry(stream: rr.RecordingStream, model: mujoco.MjModel) -> list[tup
                        static=True)
         logged.append((geom, path))
     return logged
+
+
+class TrainRecorder:
+    """``testbed train --rrd``: the loss terms at every logged step, and every
+    ``reconstruct_every`` logged steps the posterior reconstruction of one fixed sequence."""
+
+    def __init__(self, path, sequence: dict, *, reconstruct_every: int = 5,
+                 application: str = "aif-testbed train"):
+        if reconstruct_every < 1:
+            raise ValueError(f"reconstruct_every must be >= 1, got {reconstruct_every}")
+        path = pathlib.Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.stream = rr.RecordingStream(application, make_default=False)
+        self.stream.save(str(path))
+        self.sequence, self.every, self.calls = sequence, reconstruct_every, 0
+
+    @torch.no_grad()
+    def __call__(self, step: int, metrics: dict, model: StateSpaceModel) -> None:
+        self.stream.set_time("train_step", sequence=step)
+        for key in ("loss", "kl", "nll", "sequences_per_second"):
+            self.stream.log(f"train/{key}", rr.Scalars(float(metrics[key])))
+        if self.calls % self.every == 0:
+            self._reconstruct(model)
+        self.calls += 1
+
+    def _reconstruct(self, model: StateSpaceModel) -> None:
+        was_training = model.training
+        model.eval()
+        observations = self.sequence["observations"][None]
+        rollout = model.observe(observations, self.sequence["actions"][None])
+        means = torch.stack([p.mean for p in rollout["posteriors"]], 1)[0]
+        decoded = model.decode(means).mean
+        targets = rollout["targets"][0]
+        if model.is_image:
+            count = min(8, len(targets))
+            real = np.concatenate([_image(t) for t in targets[:count]], axis=1)
+            recon = np.concatenate([_image(d) for d in decoded[:count]], axis=1)
+            self.stream.log("reconstruction/real", rr.Image(real))
+            self.stream.log("reconstruction/posterior", rr.Image(recon))
+        else:
+            error = float(((decoded - targets) ** 2).mean())
+            self.stream.log("reconstruction/mse", rr.Scalars(error))
+        model.train(was_training)
+
+    def close(self) -> None:
+        self.stream.flush()
+        self.stream.disconnect()
