@@ -319,6 +319,8 @@ def cmd_run(args) -> None:
 
         check_video_path(args.video)  # refuse a bad path before any work
         env_kwargs.update(render_mode="rgb_array", render_size=(240, 320))
+    if args.max_steps:
+        env_kwargs["max_episode_steps"] = args.max_steps
     env = gym.make(env_id, **env_kwargs)
     torch.manual_seed(args.seed)
     try:
@@ -333,8 +335,9 @@ def cmd_run(args) -> None:
             raise CommandError(str(error)) from error
     else:
         observations, actions, info = tasks.record_demonstration(env, seed=args.seed + 10_000)
-        if not info.get("success", info["terminated"]):
-            raise CommandError("the demonstration did not reach the goal; pass --preference")
+        if args.preference_kind == "end" and not info.get("success", info["terminated"]):
+            raise CommandError("the demonstration did not reach the goal, so its end is no "
+                               "preference; pass --preference or --preference-kind first|spread")
         preference = agents.preference_from_demonstration(
             model, observations, actions, kind=args.preference_kind)
         path = pathlib.Path(args.model) / "preference.json"
@@ -642,6 +645,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
+    sub.add_argument("--max-steps", type=_positive, help="episode limit (default: the id's own)")
     sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
     sub.add_argument("--strip", help="FILE.gif or .mp4 of real | reconstructed | imagined "
                                      "(pixel models; all episodes)")

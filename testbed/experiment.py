@@ -198,7 +198,7 @@ def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     """Run one cell and store its result atomically; returns the result."""
     started = time.perf_counter()
     if cell.agent == "active-inference":
-        with tempfile.TemporaryDirectory(dir=out) as work:
+        with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:  # off the results tree
             result = run_active_inference(cell, protocol, pathlib.Path(work))
     else:
         result = run_dqn(cell, protocol)
