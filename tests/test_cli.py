@@ -117,11 +117,7 @@ def test_bench_gives_the_process_its_cores_back():
 
 
 def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, capsys):
-    data, run = tmp_path / "data", tmp_path / "run"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "4", "--max-steps", "30",
-                 "--obs-mode", "state", "--out", str(data)]) == 0
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
-                 "--preset", "debug"]) == 0
+    _, run = _debug_run(tmp_path, "state", 4, 30)
     capsys.readouterr()
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
                  "--K", "3", "--D", "2", "--N", "8", "--explain"]) == 0
