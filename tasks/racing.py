@@ -304,13 +304,14 @@ class RacingEnv(MujocoEnv):
     def expert_action(self, noise: float = 0.0, rng: np.random.Generator | None = None):
         """Pure pursuit on the centreline with speed control; privileged (reads the true pose).
 
-        ``noise`` adds Gaussian noise of that std to steer and gas, drawn from ``rng``.
+        ``noise`` adds Gaussian noise of that std to steer and gas, drawn from ``rng`` (default:
+        the env's own seeded generator).
         """
         physics, track = self.physics, self.track
         x, y, yaw = physics.pose()
         speed, _, _ = physics.planar_velocity()
         tile, _, _ = track.locate((x, y))
-        wheelbase = 0.64
+        wheelbase = 0.64  # axle to axle in car.xml
         lookahead = max(1.5, 0.45 * abs(speed))
         steps = int(math.ceil(lookahead / self.track_config.tile_length))
         target = track.centre[(tile + steps) % track.n_tiles]
@@ -321,7 +322,7 @@ class RacingEnv(MujocoEnv):
         gas = float(np.clip(0.6 * (target_speed - speed), 0.0, 1.0 - 0.6 * min(abs(steer), 1.0)))
         brake = float(np.clip(0.3 * (speed - target_speed - 1.0), 0.0, 1.0))
         if noise > 0:
-            rng = rng if rng is not None else np.random.default_rng()
+            rng = rng if rng is not None else self.np_random  # seeded with the env
             steer += noise * rng.standard_normal()
             gas += noise * rng.standard_normal()
         command = np.array([np.clip(steer, -1, 1), np.clip(gas, 0, 1), brake], np.float32)

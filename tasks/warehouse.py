@@ -416,7 +416,7 @@ class WarehouseEnv(MujocoEnv):
         angular = float(np.clip(3.0 * error, -MAX_ANGULAR, MAX_ANGULAR))
         linear = 0.5 if abs(error) < 0.3 else 0.0
         if noise > 0:
-            rng = rng if rng is not None else np.random.default_rng()
+            rng = rng if rng is not None else self.np_random  # seeded with the env
             linear += noise * rng.standard_normal()
             angular += noise * rng.standard_normal()
         command = np.array([np.clip(linear, -MAX_LINEAR, MAX_LINEAR),
