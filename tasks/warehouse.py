@@ -401,7 +401,7 @@ class WarehouseEnv(MujocoEnv):
         """Drive along the nearest aisle's centre at 0.5 m/s; turn round in place at its ends.
 
         Privileged (reads the true pose). ``noise`` adds Gaussian noise of that std (in
-        m/s and rad/s) from ``rng``.
+        m/s and rad/s) from ``rng`` (default: the env's own seeded generator).
         """
         x, y, yaw = self.physics.pose()
         layout = self.layout
