@@ -221,7 +221,6 @@ class RacingEnv(MujocoEnv):
         self.physics.place(float(start[0]), float(start[1]), float(self.track.heading[0]))
         self.visited = np.zeros(self.track.n_tiles, bool)
         self._tile, self._lateral = 0, 0.0
-        self._steps_reward = 0.0
 
     def _task_apply_action(self, action):
         if self.discrete_actions is not None:

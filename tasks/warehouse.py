@@ -272,6 +272,7 @@ class WarehouseEnv(MujocoEnv):
                                                  dtype=np.float32))
         self.layout: Layout | None = None
         self._expert_direction = 1.0
+        self._collisions = 0
 
     # ----- the task's hooks ---------------------------------------------------------
     def _task_observation_space(self, mode):
@@ -378,7 +379,7 @@ class WarehouseEnv(MujocoEnv):
         forward, _, yaw_rate = self.physics.planar_velocity()
         return {"x": x, "y": y, "yaw": yaw, "aisle": aisle, "aisle_offset": offset,
                 "forward_speed": forward, "yaw_rate": yaw_rate,
-                "collisions": self._collisions if hasattr(self, "_collisions") else 0,
+                "collisions": self._collisions,
                 "success": aisle >= 0 and abs(offset) < 0.25}
 
     # ----- the push, and the demonstrator -------------------------------------------------

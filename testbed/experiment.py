@@ -80,7 +80,7 @@ class Cell:
         return f"{self.agent}-{self.budget}ep-seed{self.seed}"
 
 
-def _env_kwargs(agent: str, protocol: Protocol) -> dict:
+def _env_kwargs(agent: str) -> dict:
     if agent == "dqn-state":
         return {"obs_mode": "state"}
     if agent == "dqn-cnn":
@@ -89,7 +89,7 @@ def _env_kwargs(agent: str, protocol: Protocol) -> dict:
 
 
 def _make_env(cell: Cell, protocol: Protocol):
-    env = gym.make(TASKS[cell.task], **_env_kwargs(cell.agent, protocol),
+    env = gym.make(TASKS[cell.task], **_env_kwargs(cell.agent),
                    **({"max_episode_steps": protocol.max_steps} if protocol.max_steps else {}))
     if cell.agent == "dqn-stack4":  # an MLP on one noisy position has no memory: stack four
         env = gym.wrappers.FlattenObservation(gym.wrappers.FrameStackObservation(env, 4))
