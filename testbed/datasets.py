@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import concurrent.futures
 import dataclasses
+import errno
 import json
 import multiprocessing
 import os
@@ -167,8 +168,11 @@ def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool)
         try:
             storage.update_episodes([buffer])
         except OSError as error:  # HDF5 reports a full disk as a failed driver write
+            hint = ("free some space and rerun with --resume"
+                    if error.errno == errno.ENOSPC or "No space" in str(error) else
+                    "fix the cause and rerun with --resume (finished episodes are kept)")
             raise DatasetError(f"cannot write episode {index} to {directory}: {error}; "
-                               "free some space and rerun with --resume") from None
+                               f"{hint}") from None
         fault_point("episode-write")
         target = _shard_dir(directory, index)
         if not target.exists():  # else a previous run finished it after all: keep that one
@@ -405,7 +409,7 @@ def generate(
     progress: Callable[[EpisodeSummary, int], None] | None = None,
 ) -> dict:
     """Generate (or finish) the dataset; return a summary. ``progress(summary, published)``."""
-    directory = pathlib.Path(directory)
+    directory = pathlib.Path(directory).resolve()  # Minari doubles relative storage paths
     request.validate()
     if not isinstance(workers, int) or workers < 1:
         raise DatasetError(f"--workers must be a positive integer, got {workers!r}")

@@ -218,3 +218,10 @@ def test_ray_on_a_local_instance_gives_the_same_dataset(reference, tmp_path):
     directory = tmp_path / "ray"
     datasets.generate(directory, REQUEST, ray_address="local")
     _assert_same(_contents(directory), _contents(reference))
+
+
+def test_a_relative_output_folder_works(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "10",
+                 "--obs-mode", "state", "--out", "data/relative"]) == 0
+    assert datasets.summarize("data/relative")["episodes"] == 2
