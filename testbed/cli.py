@@ -425,7 +425,7 @@ def _recorder(args, model, labels):
     try:
         return RunRecorder(model, labels, path=args.rrd, spawn=args.spawn, connect=args.connect,
                            plan_every=args.plan_every, keep_strips=bool(args.strip),
-                           application=f"aif-testbed run {args.env_id}")
+                           application=f"aif-testbed run {args.env_id.replace('/', '-')}")
     except ValueError as error:
         raise CommandError(f"--strip: {error}") from error
 
