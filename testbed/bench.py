@@ -242,6 +242,83 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
     return rows
 
 
+def _agent_seconds(env, agent, recorder, steps: int, seed: int) -> float:
+    """Wall time of ``steps`` agent steps (act, env step, and logging when ``recorder``)."""
+    observation, _ = env.reset(seed=seed)
+    agent.reset()
+    if recorder is not None:
+        recorder.begin_episode(seed)
+    physics = env.unwrapped.physics
+    start = time.perf_counter()
+    for _ in range(steps):
+        action = agent.act(observation)
+        if recorder is not None:
+            recorder.log_step(observation, agent)
+            recorder.log_scene(physics.model, physics.data)
+        observation, _, terminated, truncated, _ = env.step(action)
+        if terminated or truncated:
+            observation, _ = env.reset()
+            agent.reset()
+    return time.perf_counter() - start
+
+
+def recording_rows(repeats: int, cpu: str, steps: int = 40, pixel_steps: int = 1000) -> list[dict]:
+    """What Rerun logging (``testbed run --rrd``, plan panels every 10th decision, the scene)
+    costs: a mountain-car run with the paper's planner (K=30, D=3, N=100), with and without the
+    recorder, and the size of a ``pixel_steps``-step 64x64 racing recording. Untrained models:
+    the cost does not depend on the weights."""
+    import tempfile
+
+    import torch
+
+    from training.agent import ActiveInferenceAgent
+    from training.model import Gaussian, ModelConfig, StateSpaceModel
+    from training.planner import PlannerConfig
+    from viz.recording import RunRecorder
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rows = []
+    try:
+        env = gym.make("testbed/MountainCar-v0")
+        model = StateSpaceModel(env.observation_space, env.action_space, ModelConfig()).eval()
+        agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(4), torch.ones(4)),
+                                     env.action_space, PlannerConfig(30, 3, 100))
+        plain, logged = [], []
+        with tempfile.TemporaryDirectory() as folder:
+            for repeat in range(repeats):
+                plain.append(_agent_seconds(env, agent, None, steps, repeat) / steps * 1e3)
+                recorder = RunRecorder(model, ["0", "1"], path=f"{folder}/{repeat}.rrd")
+                logged.append(_agent_seconds(env, agent, recorder, steps, repeat) / steps * 1e3)
+                recorder.close()
+        env.close()
+        name = "run, mountain car K=30 D=3 N=100"
+        rows.append(_row(f"{name}, no recording", "ms/step", plain, renderer="n/a", cpu=cpu))
+        rows.append(_row(f"{name}, --rrd", "ms/step", logged, renderer="n/a", cpu=cpu))
+        rows.append(_row(f"{name}, --rrd overhead", "%",
+                         [(b / a - 1) * 100 for a, b in zip(plain, logged, strict=True)],
+                         renderer="n/a", cpu=cpu))
+        env = gym.make("testbed/RacingDiscrete-v0", obs_mode="pixels", image_size=64)
+        model = StateSpaceModel(env.observation_space, env.action_space,
+                                ModelConfig(state_size=16, hidden_size=128,
+                                            hidden_layers=1)).eval()
+        agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(16), torch.ones(16)),
+                                     env.action_space, PlannerConfig(1, 1, 2, rho=1e-4))
+        with tempfile.TemporaryDirectory() as folder:
+            path = f"{folder}/racing.rrd"
+            recorder = RunRecorder(model, ["forward", "left", "right"], path=path)
+            _agent_seconds(env, agent, recorder, pixel_steps, 0)
+            recorder.close()
+            size = os.path.getsize(path) / 2**20
+        env.close()
+        rows.append(_row(f"recording, {pixel_steps}-step racing pixel run 64x64", "MB",
+                         [size], renderer=str(rendering.gl_info()), cpu=cpu))
+    finally:
+        torch.set_num_threads(threads)
+    return rows
+
+
 def torch_threads() -> int:
     import torch
 
@@ -250,7 +327,8 @@ def torch_threads() -> int:
 
 def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
         memory_resets: int = 10_000, dataset_episodes: int = 0,
-        training: bool = False, planner: bool = False) -> list[dict]:
+        training: bool = False, planner: bool = False,
+        recording: bool = False) -> list[dict]:
     rows = []
     for env_id in env_ids if training else []:
         rows += training_rows(env_id)
@@ -261,6 +339,8 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
     try:
         if planner:
             rows += planner_rows(repeats, cpu)
+        if recording:
+            rows += recording_rows(repeats, cpu)
         reference = gym.make("MountainCar-v0")
         rows.append(_row("gymnasium/MountainCar-v0 state", "steps/s",
                          [_rate(reference, steps, r) for r in range(repeats)],

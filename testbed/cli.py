@@ -56,6 +56,12 @@ def _size(text: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _rrd_path(value: str) -> str:
+    if not value.endswith(".rrd"):
+        raise argparse.ArgumentTypeError(f"a Rerun recording file must end in .rrd, got {value!r}")
+    return value
+
+
 def _positive(text: str) -> int:
     try:
         value = int(text)
@@ -119,7 +125,7 @@ def cmd_bench(args) -> None:
     env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v0"])]
     rows = bench.run(env_ids, steps=args.steps, repeats=args.repeats,
                      memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes,
-                     training=args.training, planner=args.planner)
+                     training=args.training, planner=args.planner, recording=args.recording)
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
@@ -167,6 +173,12 @@ def cmd_generate(args) -> None:
         bar.close()
     print(f"{summary['episodes']} episodes, {summary['steps']} steps in {args.out} "
           f"({summary['frames_per_second']:.0f} frames/s over {summary['new_frames']} new frames)")
+    if args.rrd:
+        from viz.recording import record_dataset
+
+        logged = record_dataset(args.out, args.rrd)
+        print(f"wrote the Rerun recording {args.rrd} ({logged['episodes']} episodes, "
+              f"{logged['frames']} frames)")
 
 
 def _progress_bar(total: int, unit: str):
@@ -549,6 +561,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="also time training steps per preset (sequences/s)")
     sub.add_argument("--planner", action="store_true",
                      help="also time planner decisions (mountain car and racing settings)")
+    sub.add_argument("--recording", action="store_true",
+                     help="also time Rerun logging of a run and size a pixel recording")
     sub.add_argument("--json", action="store_true", help="one JSON object per row")
     sub.set_defaults(run=cmd_bench)
 
@@ -577,6 +591,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="extra keyword for gymnasium.make (repeatable)")
     sub.add_argument("--jpeg", action="store_true",
                      help="store images JPEG-encoded (lossy, quality 75) instead of raw")
+    sub.add_argument("--rrd", type=_rrd_path,
+                     help="also write the dataset's episodes as a Rerun recording here")
     sub.set_defaults(run=cmd_generate)
 
     dataset = commands.add_parser("dataset", help="inspect a dataset").add_subparsers(
@@ -607,7 +623,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
     sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
     sub.add_argument("--sequence-length", type=_positive, help="override the preset's length")
-    sub.add_argument("--rrd", help="record losses and periodic reconstructions for Rerun")
+    sub.add_argument("--rrd", type=_rrd_path,
+                     help="record losses and periodic reconstructions for Rerun")
     sub.add_argument("--recurrent-size", type=_positive, metavar="H",
                      help="an LSTM transition of H units (the paper's warehouse model)")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
@@ -649,7 +666,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
     sub.add_argument("--strip", help="FILE.gif or .mp4 of real | reconstructed | imagined "
                                      "(pixel models; all episodes)")
-    sub.add_argument("--rrd", help="write a Rerun recording here (headless)")
+    sub.add_argument("--rrd", type=_rrd_path, help="write a Rerun recording here (headless)")
     sub.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
     sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
     sub.add_argument("--plan-every", type=_positive, default=10,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import pathlib
 
+import gymnasium as gym
 import mujoco
 import numpy as np
 import rerun as rr
@@ -93,6 +94,8 @@ class RunRecorder:
         self._imagined: torch.Tensor | None = None
         self._decisions = 0
         self._scene_geoms: list[tuple[int, str]] = []
+        self._scene_signatures: dict[str, bytes] = {}  # entity path -> what was last logged
+        self._scene_stale = True
 
     def _log(self, *args, **kwargs) -> None:
         if self.stream is not None:
@@ -105,6 +108,7 @@ class RunRecorder:
     # ----- timeline -------------------------------------------------------------------------
     def begin_episode(self, episode: int) -> None:
         self._imagined = None
+        self._scene_stale = True
         self._set_time("episode", sequence=episode)
 
     def _tick(self) -> None:
@@ -203,16 +207,19 @@ class RunRecorder:
 
     # ----- the MuJoCo scene -----------------------------------------------------------------------
     def log_scene(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
-        """Geoms in 3D: shapes once (static), poses of the moving ones every call."""
+        """Geoms in 3D: poses of the moving ones every call; shapes and world poses at the first
+        call of each episode, for the geoms whose model entry changed (tracks and warehouses
+        rewrite meshes, ``geom_pos`` and groups at reset)."""
         if self.stream is None:
             return
-        if not self._scene_geoms:
-            self._scene_geoms = _log_geometry(self.stream, model)
         self._tick()
+        if self._scene_stale:
+            self._scene_geoms = _log_geometry(self.stream, model, self._scene_signatures)
+            self._scene_stale = False
         for geom, path in self._scene_geoms:
             if model.geom_bodyid[geom] != 0:
                 self._log(path, rr.Transform3D(translation=data.geom_xpos[geom],
-                                                     mat3x3=data.geom_xmat[geom].reshape(3, 3)))
+                                               mat3x3=data.geom_xmat[geom].reshape(3, 3)))
 
     def close(self) -> None:
         if self.stream is not None:
@@ -226,45 +233,69 @@ def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:
     return (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
 
 
-def _log_geometry(stream: rr.RecordingStream, model: mujoco.MjModel) -> list[tuple[int, str]]:
-    """Log each drawn geom's shape in its own frame; returns (geom id, entity path)."""
-    logged = []
+def _geom_signature(model: mujoco.MjModel, geom: int) -> bytes:
+    """Everything that decides how a geom is drawn, as bytes to compare between resets."""
+    parts = [model.geom_type[geom], model.geom_size[geom], model.geom_pos[geom],
+             model.geom_quat[geom], model.geom_rgba[geom], model.geom_matid[geom],
+             model.geom_group[geom]]
+    if model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_MESH:
+        mesh = model.geom_dataid[geom]
+        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        parts += [mesh, model.mesh_vert[start:start + count]]
+    return b"".join(np.asarray(part).tobytes() for part in parts)
+
+
+def _geom_shape(model: mujoco.MjModel, geom: int):
+    """The Rerun archetype of one geom in its own frame, or None for kinds not drawn."""
     kinds = mujoco.mjtGeom
+    size, colour, kind = model.geom_size[geom], _geom_colour(model, geom), model.geom_type[geom]
+    if kind == kinds.mjGEOM_BOX:
+        return rr.Boxes3D(half_sizes=[size], colors=[colour], fill_mode="solid")
+    if kind == kinds.mjGEOM_SPHERE:
+        return rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[colour], fill_mode="solid")
+    if kind in (kinds.mjGEOM_CYLINDER, kinds.mjGEOM_CAPSULE):
+        return rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[colour],
+                              fill_mode="solid")
+    if kind == kinds.mjGEOM_PLANE:
+        extent = size[:2] if size[0] > 0 else (20.0, 20.0)
+        return rr.Boxes3D(half_sizes=[[extent[0], extent[1], 0.001]], colors=[colour],
+                          fill_mode="solid")
+    if kind == kinds.mjGEOM_MESH:
+        mesh = model.geom_dataid[geom]
+        start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
+        first, faces = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
+        return rr.Mesh3D(vertex_positions=model.mesh_vert[start:start + count],
+                         triangle_indices=model.mesh_face[first:first + faces],
+                         albedo_factor=colour)
+    return None
+
+
+def _log_geometry(stream: rr.RecordingStream, model: mujoco.MjModel,
+                  signatures: dict[str, bytes]) -> list[tuple[int, str]]:
+    """Log, at the current time, the shape (and for world geoms the pose) of every drawn geom
+    whose signature changed since the last call, and clear the ones no longer drawn.
+    ``signatures`` is updated in place; returns (geom id, entity path) of the drawn geoms."""
+    drawn = []
     for geom in range(model.ngeom):
-        if model.geom_group[geom] >= 3 or model.geom_rgba[geom, 3] == 0:
-            continue
         name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom{geom}"
         path = f"scene/geoms/{name.replace('/', '_')}"
-        size, colour, kind = model.geom_size[geom], _geom_colour(model, geom), model.geom_type[geom]
-        if kind == kinds.mjGEOM_BOX:
-            shape = rr.Boxes3D(half_sizes=[size], colors=[colour], fill_mode="solid")
-        elif kind == kinds.mjGEOM_SPHERE:
-            shape = rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[colour],
-                                    fill_mode="solid")
-        elif kind in (kinds.mjGEOM_CYLINDER, kinds.mjGEOM_CAPSULE):
-            shape = rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[colour],
-                                   fill_mode="solid")
-        elif kind == kinds.mjGEOM_PLANE:
-            extent = size[:2] if size[0] > 0 else (20.0, 20.0)
-            shape = rr.Boxes3D(half_sizes=[[extent[0], extent[1], 0.001]], colors=[colour],
-                               fill_mode="solid")
-        elif kind == kinds.mjGEOM_MESH:
-            mesh = model.geom_dataid[geom]
-            start, count = model.mesh_vertadr[mesh], model.mesh_vertnum[mesh]
-            first, faces = model.mesh_faceadr[mesh], model.mesh_facenum[mesh]
-            shape = rr.Mesh3D(vertex_positions=model.mesh_vert[start:start + count],
-                              triangle_indices=model.mesh_face[first:first + faces],
-                              albedo_factor=colour)
-        else:
+        hidden = model.geom_group[geom] >= 3 or model.geom_rgba[geom, 3] == 0
+        shape = None if hidden else _geom_shape(model, geom)
+        if shape is None:
+            if signatures.pop(path, None) is not None:
+                stream.log(path, rr.Clear(recursive=False))
             continue
-        stream.log(path, shape, static=True)
-        if model.geom_bodyid[geom] == 0:  # the world's geoms never move
+        drawn.append((geom, path))
+        signature = _geom_signature(model, geom)
+        if signatures.get(path) == signature:
+            continue
+        signatures[path] = signature
+        stream.log(path, shape)
+        if model.geom_bodyid[geom] == 0:  # world geoms move only when the task rewrites them
             quat = model.geom_quat[geom]
             stream.log(path, rr.Transform3D(translation=model.geom_pos[geom],
-                                            quaternion=rr.Quaternion(xyzw=[*quat[1:], quat[0]])),
-                       static=True)
-        logged.append((geom, path))
-    return logged
+                                            quaternion=rr.Quaternion(xyzw=[*quat[1:], quat[0]])))
+    return drawn
 
 
 class TrainRecorder:
@@ -312,3 +343,71 @@ class TrainRecorder:
     def close(self) -> None:
         self.stream.flush()
         self.stream.disconnect()
+
+
+def _log_dataset_observation(stream: rr.RecordingStream, path: str, value) -> None:
+    """An image as a JPEG, a depth map as a depth image, a dict per key, else one series a
+    dimension."""
+    if isinstance(value, dict):
+        for key, item in value.items():
+            _log_dataset_observation(stream, f"{path}/{key}", item)
+        return
+    array = np.asarray(value)
+    if array.dtype == np.uint8 and array.ndim == 3 and array.shape[-1] == 3:
+        stream.log(path, rr.Image(array).compress(jpeg_quality=JPEG_QUALITY))
+    elif array.ndim >= 2:
+        stream.log(path, rr.DepthImage(array.reshape(array.shape[:2]), meter=1.0))
+    else:
+        for index, item in enumerate(array.reshape(-1).tolist()):
+            stream.log(f"{path}/{index}", rr.Scalars(float(item)))
+
+
+def _episode_steps(observations, step: int):
+    if isinstance(observations, dict):
+        return {key: _episode_steps(value, step) for key, value in observations.items()}
+    return observations[step]
+
+
+def record_dataset(directory, path, *, max_episodes: int | None = None,
+                   application: str = "aif-testbed dataset") -> dict[str, int]:
+    """``testbed generate --rrd``: every stored episode on a ``step`` timeline (global) with
+    ``episode`` and ``episode_step``: ``real/observation``, ``action/<i>``, ``reward`` and the
+    scalar ground truth the dataset kept from ``info`` (``info/<key>``). Returns counts."""
+    from testbed.datasets import open_dataset
+
+    dataset = open_dataset(directory)
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    stream = rr.RecordingStream(application, make_default=False)
+    space = dataset.observation_space
+    images = isinstance(space, gym.spaces.Box) and len(space.shape) == 3
+    stream.save(str(path), default_blueprint=rrb.Blueprint(rrb.Horizontal(
+        (rrb.Spatial2DView if images else rrb.TimeSeriesView)(origin="real", name="observation"),
+        rrb.TimeSeriesView(origin="action", name="action"),
+        rrb.TimeSeriesView(origin="info", name="ground truth")), collapse_panels=True))
+    step = episodes = 0
+    try:
+        for episode in dataset.iterate_episodes():
+            if max_episodes is not None and episodes >= max_episodes:
+                break
+            actions = np.asarray(episode.actions)
+            infos = episode.infos or {}
+            for t in range(len(episode.rewards) + 1):
+                stream.set_time("step", sequence=step)
+                stream.set_time("episode", sequence=episodes)
+                stream.set_time("episode_step", sequence=t)
+                _log_dataset_observation(stream, "real/observation",
+                                         _episode_steps(episode.observations, t))
+                for key, values in infos.items():
+                    if np.ndim(values) == 1:
+                        stream.log(f"info/{key}", rr.Scalars(float(values[t])))
+                if t < len(episode.rewards):
+                    for index, item in enumerate(np.atleast_1d(actions[t]).tolist()):
+                        stream.log(f"action/{index}", rr.Scalars(float(item)))
+                    stream.log("reward", rr.Scalars(float(episode.rewards[t])))
+                step += 1
+            episodes += 1
+    finally:
+        stream.flush()
+        stream.disconnect()
+    return {"episodes": episodes, "frames": step}

@@ -1,0 +1,93 @@
+"""Rerun recordings read back with Rerun's own reader: datasets and the MuJoCo scene."""
+
+import types
+from collections import Counter
+
+import gymnasium as gym
+import pytest
+
+import tasks  # noqa: F401  (registers the ids)
+from testbed.cli import main
+
+rerun = pytest.importorskip("rerun")
+from rerun.chunk import RrdReader  # noqa: E402
+
+from viz.recording import RunRecorder  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _no_analytics(monkeypatch):
+    monkeypatch.setenv("RERUN_ANALYTICS", "0")
+
+
+def _rows(path) -> Counter:
+    rows = Counter()
+    for chunk in RrdReader(path).stream():
+        rows[chunk.entity_path] += chunk.num_rows
+    return rows
+
+
+@pytest.mark.parametrize("mode, observation_path", [("state", "/real/observation/1"),
+                                                     ("pixels", "/real/observation")])
+def test_generate_writes_the_dataset_as_a_recording(tmp_path, capsys, mode, observation_path):
+    rrd = tmp_path / "data.rrd"
+    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "15",
+                 "--obs-mode", mode, "--out", str(tmp_path / "data"), "--rrd", str(rrd)]) == 0
+    assert "2 episodes, 32 frames" in capsys.readouterr().out
+    rows = _rows(rrd)
+    assert rows[observation_path] == 32  # 2 episodes of 15 steps and 16 observations
+    assert rows["/action/0"] == rows["/reward"] == 30
+    assert rows["/info/position"] == 32
+
+
+def test_a_recording_path_must_end_in_rrd(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["generate", "testbed/MountainCar-v0", "--episodes", "1", "--out",
+              str(tmp_path / "data"), "--rrd", str(tmp_path / "data.mp4")])
+    assert "must end in .rrd" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
+
+
+def _record_scene(tmp_path, env_id: str, seeds) -> Counter:
+    env = gym.make(env_id, obs_mode="state")
+    recorder = RunRecorder(types.SimpleNamespace(is_image=False), ["a"], path=tmp_path / "s.rrd")
+    physics = env.unwrapped.physics
+    for episode, seed in enumerate(seeds):
+        env.reset(seed=seed)
+        recorder.begin_episode(episode)
+        for _ in range(3):
+            recorder.log_scene(physics.model, physics.data)
+            recorder.step += 1
+            env.step(env.action_space.sample())
+    recorder.close()
+    env.close()
+    return _rows(tmp_path / "s.rrd")
+
+
+def test_scene_geometry_is_logged_again_when_a_reset_rewrites_it(tmp_path):
+    rows = _record_scene(tmp_path, "testbed/Racing-v0", seeds=[0, 1, 1])
+    # a new track rewrites the road mesh: logged at episodes 0 and 1, not again for the same
+    # track; the car's own shape never changes, its pose is logged every step
+    road = [path for path in rows if path.startswith("/scene/geoms/road_light")]
+    assert road and rows[road[0]] == 2 * 2  # the shape and the world pose, twice
+    chassis = next(path for path in rows if path.startswith("/scene/geoms/car_body"))
+    assert rows[chassis] == 1 + 9
+
+
+def test_scene_clears_geoms_a_reset_hides(tmp_path):
+    rows = _record_scene(tmp_path, "testbed/Warehouse-v0", seeds=[0, 1, 2, 3])
+    # layouts of different sizes hide and show rack modules: some geoms are logged, cleared
+    # and logged again, so their row counts differ from the fixed walls' single shape + pose
+    counts = {path: n for path, n in rows.items() if path.startswith("/scene/geoms/")}
+    assert max(counts.values()) > min(counts.values())
+    assert any(n % 2 == 1 for n in counts.values())  # a Clear row makes the count odd
+
+
+def test_bench_measures_what_recording_costs():
+    from testbed import bench
+
+    rows = {row["name"]: row for row in bench.recording_rows(1, "cpu", steps=3, pixel_steps=12)}
+    name = "run, mountain car K=30 D=3 N=100"
+    plain, logged = rows[f"{name}, no recording"]["median"], rows[f"{name}, --rrd"]["median"]
+    assert rows[f"{name}, --rrd overhead"]["median"] == pytest.approx((logged / plain - 1) * 100)
+    assert 0 < rows["recording, 12-step racing pixel run 64x64"]["median"] < 5  # MB
