@@ -244,6 +244,8 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
 
 def _agent_seconds(env, agent, recorder, steps: int, seed: int) -> float:
     """Wall time of ``steps`` agent steps (act, env step, and logging when ``recorder``)."""
+    from viz.recording import camera_view
+
     observation, _ = env.reset(seed=seed)
     agent.reset()
     if recorder is not None:
@@ -254,7 +256,7 @@ def _agent_seconds(env, agent, recorder, steps: int, seed: int) -> float:
         action = agent.act(observation)
         if recorder is not None:
             recorder.log_step(observation, agent)
-            recorder.log_scene(physics.model, physics.data)
+            recorder.log_scene(physics.model, physics.data, **camera_view(env, observation))
         observation, _, terminated, truncated, _ = env.step(action)
         if terminated or truncated:
             observation, _ = env.reset()

@@ -362,6 +362,8 @@ def cmd_run(args) -> None:
               for a in agent.env_actions]
     recorder = _recorder(args, model, labels)
     if recorder is not None:
+        from viz.recording import camera_view
+
         recorder.log_preference(preference)
     bar = _progress_bar(args.episodes, "episodes")
     results = []
@@ -377,7 +379,8 @@ def cmd_run(args) -> None:
             if recorder is not None:
                 recorder.log_step(observation, agent)
                 physics = env.unwrapped.physics
-                recorder.log_scene(physics.model, physics.data)
+                recorder.log_scene(physics.model, physics.data,
+                                   **camera_view(env, observation))
             if args.explain and episode == 0 and steps == 0:
                 bar.clear()
                 print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")

@@ -5,14 +5,14 @@ from collections import Counter
 
 import gymnasium as gym
 import pytest
+from rerun.chunk import RrdReader
 
 import tasks  # noqa: F401  (registers the ids)
 from testbed.cli import main
+from viz.recording import RunRecorder, camera_view
 
-rerun = pytest.importorskip("rerun")
-from rerun.chunk import RrdReader  # noqa: E402
-
-from viz.recording import RunRecorder  # noqa: E402
+# Rerun reports a malformed archetype as a warning and drops it: here that fails the test.
+pytestmark = pytest.mark.filterwarnings("error::rerun.error_utils.RerunWarning")
 
 
 @pytest.fixture(autouse=True)
@@ -48,17 +48,17 @@ def test_a_recording_path_must_end_in_rrd(tmp_path, capsys):
     assert not (tmp_path / "data").exists()
 
 
-def _record_scene(tmp_path, env_id: str, seeds) -> Counter:
-    env = gym.make(env_id, obs_mode="state")
+def _record_scene(tmp_path, env_id: str, seeds, obs_mode: str = "state") -> Counter:
+    env = gym.make(env_id, obs_mode=obs_mode)
     recorder = RunRecorder(types.SimpleNamespace(is_image=False), ["a"], path=tmp_path / "s.rrd")
     physics = env.unwrapped.physics
     for episode, seed in enumerate(seeds):
-        env.reset(seed=seed)
+        observation, _ = env.reset(seed=seed)
         recorder.begin_episode(episode)
         for _ in range(3):
-            recorder.log_scene(physics.model, physics.data)
+            recorder.log_scene(physics.model, physics.data, **camera_view(env, observation))
             recorder.step += 1
-            env.step(env.action_space.sample())
+            observation, *_ = env.step(env.action_space.sample())
     recorder.close()
     env.close()
     return _rows(tmp_path / "s.rrd")
@@ -91,3 +91,13 @@ def test_bench_measures_what_recording_costs():
     plain, logged = rows[f"{name}, no recording"]["median"], rows[f"{name}, --rrd"]["median"]
     assert rows[f"{name}, --rrd overhead"]["median"] == pytest.approx((logged / plain - 1) * 100)
     assert 0 < rows["recording, 12-step racing pixel run 64x64"]["median"] < 5  # MB
+
+
+def test_the_observation_camera_is_a_frustum_holding_what_it_saw(tmp_path):
+    rows = _record_scene(tmp_path, "testbed/Warehouse-v0", seeds=[0, 1], obs_mode="pixels")
+    # per step one pose and one image, once a pinhole
+    assert rows["/scene/cameras/robot_eye"] == 6 + 6 + 1
+    pinholes = [chunk for chunk in RrdReader(tmp_path / "s.rrd").stream()
+                if chunk.entity_path == "/scene/cameras/robot_eye"
+                and any("Pinhole" in str(c) for c in chunk.to_record_batch().schema.names)]
+    assert pinholes

@@ -206,10 +206,12 @@ class RunRecorder:
                                 static=True)
 
     # ----- the MuJoCo scene -----------------------------------------------------------------------
-    def log_scene(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
+    def log_scene(self, model: mujoco.MjModel, data: mujoco.MjData, *,
+                  camera: str | None = None, image: np.ndarray | None = None) -> None:
         """Geoms in 3D: poses of the moving ones every call; shapes and world poses at the first
         call of each episode, for the geoms whose model entry changed (tracks and warehouses
-        rewrite meshes, ``geom_pos`` and groups at reset)."""
+        rewrite meshes, ``geom_pos`` and groups at reset). ``camera``: a camera's frustum at
+        ``scene/cameras/<name>`` with ``image`` (H, W, 3 uint8), what it saw, inside it."""
         if self.stream is None:
             return
         self._tick()
@@ -220,6 +222,27 @@ class RunRecorder:
             if model.geom_bodyid[geom] != 0:
                 self._log(path, rr.Transform3D(translation=data.geom_xpos[geom],
                                                mat3x3=data.geom_xmat[geom].reshape(3, 3)))
+        if camera:
+            self._log_camera(model, data, camera, image)
+
+    def _log_camera(self, model, data, name: str, image: np.ndarray | None) -> None:
+        index = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if index < 0:
+            raise ValueError(f"the model has no camera {name!r}")
+        path = f"scene/cameras/{name.replace('/', '_')}"
+        self._log(path, rr.Transform3D(translation=data.cam_xpos[index],
+                                       mat3x3=data.cam_xmat[index].reshape(3, 3)))
+        if model.cam_projection[index] != mujoco.mjtProjection.mjPROJ_PERSPECTIVE:
+            return  # an orthographic view has no frustum
+        height, width = image.shape[:2] if image is not None else (480, 640)
+        if path not in self._scene_signatures:  # MuJoCo cameras look along -z, y up
+            self._scene_signatures[path] = b"pinhole"
+            focal = float(height / 2 / np.tan(np.deg2rad(model.cam_fovy[index]) / 2))
+            self._log(path, rr.Pinhole(focal_length=focal, resolution=[width, height],
+                                       camera_xyz=rr.ViewCoordinates.RUB,
+                                       image_plane_distance=0.3))
+        if image is not None:
+            self._log(path, rr.Image(image).compress(jpeg_quality=JPEG_QUALITY))
 
     def close(self) -> None:
         if self.stream is not None:
@@ -411,3 +434,12 @@ def record_dataset(directory, path, *, max_episodes: int | None = None,
         stream.flush()
         stream.disconnect()
     return {"episodes": episodes, "frames": step}
+
+
+def camera_view(env: gym.Env, observation) -> dict:
+    """``log_scene`` keywords for ``env``'s observation camera and, when the observation is
+    that camera's picture (or holds one), the picture."""
+    values = observation.values() if isinstance(observation, dict) else [observation]
+    image = next((np.asarray(v) for v in values if np.asarray(v).dtype == np.uint8
+                  and np.asarray(v).ndim == 3 and np.asarray(v).shape[-1] == 3), None)
+    return {"camera": getattr(env.unwrapped, "observation_camera", None) or None, "image": image}
