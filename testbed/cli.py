@@ -129,13 +129,13 @@ def cmd_bench(args) -> None:
     print(bench.format_json(rows) if args.json else bench.format_table(rows))
 
 
-def _env_kwargs(pairs: list[str] | None) -> dict:
+def _env_kwargs(pairs: list[str] | None, flag: str = "--env-kwarg") -> dict:
     """``key=value`` pairs, values parsed as JSON when they can be (``image_size=96``)."""
     kwargs = {}
     for pair in pairs or []:
         key, sep, value = pair.partition("=")
         if not sep or not key:
-            raise CommandError(f"--env-kwarg expects key=value, got {pair!r}")
+            raise CommandError(f"{flag} expects key=value, got {pair!r}")
         try:
             kwargs[key] = json.loads(value)
         except json.JSONDecodeError:
@@ -326,6 +326,7 @@ def cmd_run(args) -> None:
     except ValueError as error:
         raise CommandError(str(error)) from error
     env_kwargs = _run_env_kwargs(args.model)
+    reset_options = _env_kwargs(args.reset_option, "--reset-option") or None
     if args.video:
         from viz.video import check_video_path
 
@@ -368,7 +369,7 @@ def cmd_run(args) -> None:
     bar = _progress_bar(args.episodes, "episodes")
     results = []
     for episode in range(args.episodes):
-        observation, _ = env.reset(seed=args.seed + episode)
+        observation, _ = env.reset(seed=args.seed + episode, options=reset_options)
         agent.reset()
         if recorder is not None:
             recorder.begin_episode(episode)
@@ -666,6 +667,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
     sub.add_argument("--max-steps", type=_positive, help="episode limit (default: the id's own)")
+    sub.add_argument("--reset-option", action="append", metavar="KEY=VALUE",
+                     help="passed to env.reset(options=...), e.g. position=-0.5 (repeatable)")
     sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
     sub.add_argument("--strip", help="FILE.gif or .mp4 of real | reconstructed | imagined "
                                      "(pixel models; all episodes)")

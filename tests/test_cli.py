@@ -120,9 +120,11 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     _, run = _debug_run(tmp_path, "state", 4, 30)
     capsys.readouterr()
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
-                 "--K", "3", "--D", "2", "--N", "8", "--explain"]) == 0
+                 "--K", "3", "--D", "2", "--N", "8", "--explain", "--reset-option",
+                 "position=-0.5"]) == 0
     output = capsys.readouterr().out
     assert "root G:" in output and "0-1" in output and "success rate" in output
+    assert "predicted-observation variance" in output
     summary = json.loads((run / "run-summary.json").read_text())
     assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0
     assert (run / "preference.json").is_file()
@@ -133,6 +135,9 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert "need a pixel model" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--rho", "0"]) == 2
     assert "rho must be" in capsys.readouterr().err
+    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--reset-option",
+                 "position"]) == 2
+    assert "--reset-option expects key=value" in capsys.readouterr().err
 
 
 def _debug_run(tmp_path, mode: str, episodes: int, steps: int):

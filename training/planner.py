@@ -62,7 +62,10 @@ class Plan:
     ``levels[d]`` describes the P^(d+1) branches of depth d+1, in order (branch b's
     children are b*P .. b*P+P-1): ``risk`` and ``ambiguity`` (branches, K) per step,
     ``local`` (branches,) their K-step sum, ``G`` (branches,) including the weighted
-    children, and ``observation_means`` (branches, K, *obs) for pictures.
+    children, ``observation_means`` (branches, K, *obs) for pictures and
+    ``observation_variance`` (branches, K), the spread of the predicted observations that the
+    ambiguity is the entropy of, averaged over observation dimensions, and ``entropy``
+    (branches, K), that entropy before the 1/rho.
     """
 
     G: torch.Tensor  # (P,) for the root policies
@@ -131,7 +134,7 @@ class Planner:
             actions = policies.repeat(len(states) // count, 1)  # (branches, A)
             branches = len(states)
             flat_actions = actions.repeat_interleave(config.samples, 0)
-            risks, ambiguities, observation_means = [], [], []
+            risks, ambiguities, observation_means, variances, entropies = [], [], [], [], []
             flat = states.reshape(branches * config.samples, -1)
             for _ in range(config.horizon):
                 flat = model.transition(flat, flat_actions).sample()
@@ -142,9 +145,11 @@ class Planner:
                     self.preference.std.expand_as(state_stats.std),
                 )
                 risks.append(kl_divergence(state_stats, preference))
-                ambiguity, mean = self._ambiguity(flat, branches)
+                ambiguity, mean, variance = self._ambiguity(flat, branches)
                 ambiguities.append(ambiguity / config.rho)
+                entropies.append(ambiguity)
                 observation_means.append(mean)
+                variances.append(variance)
             states = flat.reshape(branches, config.samples, -1)
             risk, ambiguity = torch.stack(risks, 1), torch.stack(ambiguities, 1)
             levels.append(
@@ -153,6 +158,8 @@ class Planner:
                     "ambiguity": ambiguity,
                     "local": (risk + ambiguity).sum(1),
                     "observation_means": torch.stack(observation_means, 1),
+                    "observation_variance": torch.stack(variances, 1),
+                    "entropy": torch.stack(entropies, 1),
                     "actions": actions,
                 }
             )
@@ -175,20 +182,23 @@ class Planner:
         return Plan(root, choice, levels)
 
     def _ambiguity(self, flat_states: torch.Tensor, branches: int):
-        """Per-branch ambiguity (before 1/rho) and the mean predicted observation."""
+        """Per-branch ambiguity (before 1/rho), the mean predicted observation and the
+        predicted observations' variance (mean over dimensions)."""
         config, model = self.config, self.model
         likelihood = model.likelihood(flat_states)
         shape = (branches, config.samples, *likelihood.mean.shape[1:])
         means = likelihood.mean.reshape(shape)
         if config.ambiguity == "expected":
             entropy = _gaussian_entropy(likelihood.std).reshape(branches, config.samples)
-            return entropy.mean(1), means.mean(1)
+            variance = (likelihood.std**2).reshape(branches, config.samples, -1).mean((1, 2))
+            return entropy.mean(1), means.mean(1), variance
         if getattr(model, "is_image", False):
             spread = _sample_statistics(means, config.pixel_variance_floor)
         else:
             observed = Gaussian(likelihood.mean, likelihood.std).sample().reshape(shape)
             spread = _sample_statistics(observed, 1e-12)
-        return _gaussian_entropy(spread.std), means.mean(1)
+        variance = (spread.std**2).flatten(1).mean(1)
+        return _gaussian_entropy(spread.std), means.mean(1), variance
 
 
 @torch.no_grad()
@@ -207,7 +217,7 @@ def loop_root_G(planner: Planner, belief: torch.Tensor) -> torch.Tensor:
                 stats = _sample_statistics(flat[None], config.state_variance_floor)
                 local = local + kl_divergence(stats, Gaussian(preference.mean[None],
                                                               preference.std[None]))[0]
-                ambiguity, _ = planner._ambiguity(flat, 1)
+                ambiguity, _, _ = planner._ambiguity(flat, 1)
                 local = local + ambiguity[0] / config.rho
             if depth + 1 < config.depth:
                 children = branch_values(flat, depth + 1)
@@ -244,6 +254,11 @@ def explain(plan: Plan, labels: list[str]) -> str:
     rows = [f"{'policy':<{width}} {'risk':>10} {'ambiguity':>10} {'G':>10}"]
     for name, risk, ambiguity in leaf_summaries(plan, labels):
         rows.append(f"{name:<{width}} {risk:>10.2f} {ambiguity:>10.2f} {risk + ambiguity:>10.2f}")
+    variance = torch.cat([level["observation_variance"].flatten() for level in plan.levels])
+    entropy = torch.cat([level["entropy"].flatten() for level in plan.levels])
+    rows.append(f"predicted-observation variance, mean over branches and steps: "
+                f"{float(variance.mean()):.3g} (ambiguity per step before 1/rho: "
+                f"{float(entropy.mean()):.3f} nats)")
     rows.append(
         "root G: "
         + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))

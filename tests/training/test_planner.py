@@ -127,3 +127,19 @@ def test_batched_tree_agrees_with_the_branch_by_branch_reference():
     batched = planner.plan(torch.zeros(20_000, 1)).G
     reference = loop_root_G(planner, torch.zeros(20_000, 1))
     torch.testing.assert_close(batched, reference, rtol=0.01, atol=0.05)
+
+
+def test_levels_report_the_spread_that_the_ambiguity_is_the_entropy_of():
+    torch.manual_seed(2)
+    config = PlannerConfig(horizon=4, depth=2, samples=500, rho=0.25)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(500, 1)
+    )
+    for level in plan.levels:
+        # one observation dimension: H = log(2 pi e variance) / 2, and ambiguity is H / rho
+        expected = 0.5 * torch.log(2 * math.pi * math.e * level["observation_variance"])
+        assert torch.allclose(level["entropy"], expected, atol=1e-4)
+        assert torch.allclose(level["ambiguity"], level["entropy"] / 0.25)
+    # the belief spreads as it is rolled forward, so later steps are less certain
+    variance = plan.levels[0]["observation_variance"]
+    assert bool((variance[:, -1] > variance[:, 0]).all())
