@@ -405,7 +405,10 @@ def cmd_run(args) -> None:
 
             write_video(frames, args.video, env.metadata["render_fps"])
         results.append({"episode": episode, "return": total, "steps": steps,
-                        "success": bool(info.get("success", terminated))})
+                        "success": bool(info.get("success", terminated)),
+                        "final_info": {key: float(value) for key, value in info.items()
+                                       if np.ndim(value) == 0
+                                       and np.asarray(value).dtype.kind in "biuf"}})
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     bar.close()
