@@ -127,6 +127,8 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert "predicted-observation variance" in output
     summary = json.loads((run / "run-summary.json").read_text())
     assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0
+    final = summary["results"][0]["final_info"]  # the last step's scalar ground truth
+    assert -1.2 <= final["position"] <= 0.6 and "velocity" in final
     assert (run / "preference.json").is_file()
     assert (run / "training.png").stat().st_size > 1000  # written by train
     assert (run / "first-decision-rho0.1.png").stat().st_size > 1000  # by --explain
