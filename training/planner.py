@@ -80,6 +80,11 @@ def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
     return Gaussian(mean, variance.sqrt())
 
 
+def _per_branch(values: torch.Tensor, branches: int) -> torch.Tensor:
+    """(K * branches, ...) in step-major order -> (branches, K, ...)."""
+    return values.reshape(-1, branches, *values.shape[1:]).transpose(0, 1)
+
+
 def _gaussian_entropy(std: torch.Tensor) -> torch.Tensor:
     return (0.5 * LOG_2PI_E + torch.log(std)).flatten(1).sum(-1)
 
@@ -134,32 +139,30 @@ class Planner:
             actions = policies.repeat(len(states) // count, 1)  # (branches, A)
             branches = len(states)
             flat_actions = actions.repeat_interleave(config.samples, 0)
-            risks, ambiguities, observation_means, variances, entropies = [], [], [], [], []
             flat = states.reshape(branches * config.samples, -1)
-            for _ in range(config.horizon):
+            trajectory = []
+            for _ in range(config.horizon):  # only the transition is sequential
                 flat = model.transition(flat, flat_actions).sample()
-                samples = flat.reshape(branches, config.samples, -1)
-                state_stats = _sample_statistics(samples, config.state_variance_floor)
-                preference = Gaussian(
-                    self.preference.mean.expand_as(state_stats.mean),
-                    self.preference.std.expand_as(state_stats.std),
-                )
-                risks.append(kl_divergence(state_stats, preference))
-                ambiguity, mean, variance = self._ambiguity(flat, branches)
-                ambiguities.append(ambiguity / config.rho)
-                entropies.append(ambiguity)
-                observation_means.append(mean)
-                variances.append(variance)
+                trajectory.append(flat)
             states = flat.reshape(branches, config.samples, -1)
-            risk, ambiguity = torch.stack(risks, 1), torch.stack(ambiguities, 1)
+            # risk and ambiguity of all K steps at once: (K * branches, N, ...) -> (branches, K)
+            steps = torch.stack(trajectory).reshape(config.horizon * branches, config.samples, -1)
+            state_stats = _sample_statistics(steps, config.state_variance_floor)
+            preference = Gaussian(self.preference.mean.expand_as(state_stats.mean),
+                                  self.preference.std.expand_as(state_stats.std))
+            risk = kl_divergence(state_stats, preference)
+            entropy, means, variance = self._ambiguity(steps.flatten(0, 1),
+                                                       config.horizon * branches)
+            risk, entropy = _per_branch(risk, branches), _per_branch(entropy, branches)
+            ambiguity = entropy / config.rho
             levels.append(
                 {
                     "risk": risk,
                     "ambiguity": ambiguity,
                     "local": (risk + ambiguity).sum(1),
-                    "observation_means": torch.stack(observation_means, 1),
-                    "observation_variance": torch.stack(variances, 1),
-                    "entropy": torch.stack(entropies, 1),
+                    "observation_means": _per_branch(means, branches),
+                    "observation_variance": _per_branch(variance, branches),
+                    "entropy": entropy,
                     "actions": actions,
                 }
             )
