@@ -245,7 +245,10 @@ def cmd_train(args) -> None:
     import minari
 
     space = minari.MinariDataset(args.data).observation_space
-    model_config, train_config = trainer.preset(args.preset, space)
+    try:
+        model_config, train_config = trainer.preset(args.preset, space)
+    except TypeError as error:
+        raise CommandError(f"{args.data}: {error}") from error
     if args.steps:
         train_config.steps = args.steps
     if args.minutes:

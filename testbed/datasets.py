@@ -121,6 +121,14 @@ def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
     }
 
 
+def _stack(values: list):
+    """Per-step values as one array, or for dict observations (warehouse ``rgbd``) one array
+    per key, which is how Minari stores a ``Dict`` space."""
+    if isinstance(values[0], dict):
+        return {key: _stack([value[key] for value in values]) for key in values[0]}
+    return np.stack(values)
+
+
 def rollout_episode(request: GenerationRequest, index: int):
     """Run episode ``index``; return its Minari ``EpisodeBuffer`` and a summary."""
     from minari.data_collector.episode_buffer import EpisodeBuffer
@@ -150,7 +158,7 @@ def rollout_episode(request: GenerationRequest, index: int):
             fault_point("mid-episode")
         if terminated or truncated:
             break
-    buffer = EpisodeBuffer(id=0, seed=seed, observations=np.stack(observations),
+    buffer = EpisodeBuffer(id=0, seed=seed, observations=_stack(observations),
                            actions=np.stack(actions), rewards=rewards, terminations=terminations,
                            truncations=truncations, infos=_info_arrays(infos))
     summary = EpisodeSummary(index, len(rewards), float(sum(rewards)), infos[-1].get("success"))

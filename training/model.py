@@ -93,6 +93,15 @@ def kl_divergence(q: Gaussian, p: Gaussian) -> torch.Tensor:
     return kl.flatten(1).sum(-1)
 
 
+def check_observation_space(space: gym.Space) -> None:
+    """The model reads one Box: a vector, or an (H, W, 3) uint8 image."""
+    if not isinstance(space, gym.spaces.Box):
+        hint = (" (the paper drops the depth: record with --obs-mode pixels)"
+                if isinstance(space, gym.spaces.Dict) else "")
+        raise TypeError(f"the model takes Box observations (vectors or HxWx3 images), "
+                        f"got {space}{hint}")
+
+
 class GaussianHead(nn.Module):
     """A linear layer to (mean, softplus std + floor)."""
 
@@ -174,8 +183,7 @@ class StateSpaceModel(nn.Module):
     ):
         super().__init__()
         self.config = config = config or ModelConfig()
-        if not isinstance(observation_space, gym.spaces.Box):
-            raise TypeError(f"observations must be a Box space, got {observation_space}")
+        check_observation_space(observation_space)
         self.observation_shape = tuple(observation_space.shape)
         self.is_image = (
             len(self.observation_shape) == 3

@@ -23,7 +23,13 @@ import torch
 
 from testbed.faults import fault_point
 from training.data import SequenceDataset
-from training.model import LossOptions, ModelConfig, StateSpaceModel, free_energy
+from training.model import (
+    LossOptions,
+    ModelConfig,
+    StateSpaceModel,
+    check_observation_space,
+    free_energy,
+)
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -62,6 +68,7 @@ def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainC
     (about 6,500 steps) 1e-4 leaves the unobserved velocity half learned (MLP probe R^2
     0.45 to 0.75), 3e-3 learns it (0.95).
     """
+    check_observation_space(observation_space)
     image = len(observation_space.shape) == 3
     if name == "paper":
         if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15

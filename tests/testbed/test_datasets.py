@@ -225,3 +225,18 @@ def test_a_relative_output_folder_works(tmp_path, monkeypatch):
     assert main(["generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "10",
                  "--obs-mode", "state", "--out", "data/relative"]) == 0
     assert datasets.summarize("data/relative")["episodes"] == 2
+
+
+def test_dict_observations_are_stored_per_key_and_the_model_refuses_them(tmp_path, capsys):
+    # the warehouse's rgbd mode is a Dict space; Minari stores it as one array per key
+    request = datasets.GenerationRequest("testbed/WarehouseDiscrete-v0", 1, "expert", 0,
+                                         max_steps=6, env_kwargs={"obs_mode": "rgbd"})
+    datasets.generate(tmp_path / "data", request)
+    episode = next(datasets.open_dataset(tmp_path / "data").iterate_episodes())
+    assert episode.observations["pixels"].shape == (7, 64, 64, 3)
+    assert episode.observations["depth"].shape == (7, 64, 64)
+    assert float(episode.observations["depth"].min()) > 0
+    assert main(["train", "testbed/WarehouseDiscrete-v0", "--data", str(tmp_path / "data"),
+                 "--out", str(tmp_path / "run"), "--preset", "debug"]) == 2
+    assert "--obs-mode pixels" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
