@@ -237,3 +237,20 @@ def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatc
     logged = len((tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
     assert rows["/train/loss"] == rows["/train/kl"] == logged
     assert rows["/reconstruction/real"] == rows["/reconstruction/posterior"] == -(-logged // 5)
+
+
+def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_path, capsys):
+    import runpy
+
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["generate", "testbed/WarehouseDiscrete-v0", "--episodes", "2", "--max-steps",
+                 "12", "--policy", "expert", "--obs-mode", "pixels", "--out", str(data)]) == 0
+    assert main(["train", "testbed/WarehouseDiscrete-v0", "--data", str(data), "--out", str(run),
+                 "--preset", "debug"]) == 0
+    script = runpy.run_path("scripts/evaluate_warehouse.py")
+    assert script["main"]([str(run), "--horizons", "2,3", "--episodes", "1", "--steps", "8",
+                           "--push-at", "4"]) == 0
+    rows = json.loads((run / "warehouse-eval.json").read_text())
+    assert [row["agent"].split(" H=")[0] for row in rows] == [
+        "random", "demonstrator", "active inference", "active inference"]
+    assert all(0 <= row["in_aisle"] <= 1 and row["collisions"] >= 0 for row in rows)
