@@ -218,6 +218,7 @@ class MountainCarEnv(MujocoEnv):
                          render_size=render_size, render_quality=render_quality)
         self.action_space = (gym.spaces.Box(-1.0, 1.0, (1,), dtype=np.float32) if continuous
                              else gym.spaces.Discrete(2))
+        self.action_labels = None if continuous else ("left", "right")
 
     def _task_observation_space(self, mode):
         if mode == "noisy_position":

@@ -31,6 +31,8 @@ PAPER_ACTIONS = np.array([[0.0, 0.5, 0.0], [-1.0, 0.25, 0.0], [1.0, 0.25, 0.0]],
 CARRACING_ACTIONS = np.array([[0.0, 0.0, 0.0], [-1.0, 0.0, 0.0], [1.0, 0.0, 0.0],
                               [0.0, 1.0, 0.0], [0.0, 0.0, 0.8]], np.float32)
 ACTION_SETS = {"continuous": None, "paper": PAPER_ACTIONS, "carracing": CARRACING_ACTIONS}
+ACTION_LABELS = {"paper": ("forward", "left", "right"),
+                 "carracing": ("nothing", "left", "right", "gas", "brake")}
 LAP_COMPLETE_PERCENT = 0.95
 WHEELS = ("front_left", "front_right", "rear_left", "rear_right")
 _ROAD_MESHES = {"road_light": "road", "road_dark": "road_dark", "kerb_red": "kerb_red",
@@ -185,6 +187,7 @@ class RacingEnv(MujocoEnv):
         self.track_config = track or TrackConfig()
         self.action_set = action_set
         self.discrete_actions = ACTION_SETS[action_set]
+        self.action_labels = ACTION_LABELS.get(action_set)
         self.view_size = float(view_size)
         physics = RacingPhysics.from_mjcf(build_scene(self.car_config, self.track_config))
         physics.model.cam_fovy[physics.follow_camera] = self.view_size

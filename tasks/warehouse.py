@@ -266,6 +266,7 @@ class WarehouseEnv(MujocoEnv):
         super().__init__(physics, frame_skip=20, obs_mode=obs_mode, render_mode=render_mode,
                          image_size=image_size, render_size=render_size,
                          render_quality=render_quality)
+        self.action_labels = ("straight", "left", "right") if action_set == "paper" else None
         self.action_space = (gym.spaces.Discrete(len(PAPER_ACTIONS)) if action_set == "paper"
                              else gym.spaces.Box(np.array([-MAX_LINEAR, -MAX_ANGULAR], np.float32),
                                                  np.array([MAX_LINEAR, MAX_ANGULAR], np.float32),

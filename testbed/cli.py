@@ -362,8 +362,11 @@ def cmd_run(args) -> None:
         print(f"preference from a {len(actions)}-step demonstration: {path}")
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
                                         seed=args.seed)
-    labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
-              for a in agent.env_actions]
+    labels = getattr(env.unwrapped, "action_labels", None)
+    if labels is None or len(labels) != len(agent.env_actions):
+        labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
+                  for a in agent.env_actions]
+    labels = list(labels)
     recorder = _recorder(args, model, labels)
     if recorder is not None:
         from viz.recording import camera_view

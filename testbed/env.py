@@ -40,6 +40,8 @@ class MujocoEnv(gym.Env):
     observation_modes: tuple[str, ...] = (PIXELS,)
     observation_camera: str = ""
     render_camera: str = ""
+    #: names of the discrete actions, for tables and plots (None for continuous actions)
+    action_labels: tuple[str, ...] | None = None
 
     def __init__(self, physics: Physics, *, frame_skip: int, obs_mode: str,
                  render_mode: str | None = None, image_size=64, render_size=(240, 320),

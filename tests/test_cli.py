@@ -123,7 +123,7 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
                  "--K", "3", "--D", "2", "--N", "8", "--explain", "--reset-option",
                  "position=-0.5"]) == 0
     output = capsys.readouterr().out
-    assert "root G:" in output and "0-1" in output and "success rate" in output
+    assert "root G:" in output and "left-right" in output and "success rate" in output
     assert "predicted-observation variance" in output
     summary = json.loads((run / "run-summary.json").read_text())
     assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0

@@ -102,3 +102,15 @@ def test_module_prefixed_id_needs_no_import(env_id, tmp_path):
                             cwd=tmp_path, timeout=120)
     assert result.returncode == 0, result.stderr
     assert result.stdout.strip() == str(gym.make(env_id, obs_mode="state").observation_space.shape)
+
+
+@pytest.mark.parametrize("env_id", list(tasks.DESCRIPTIONS))
+def test_discrete_actions_have_one_label_each(env_id):
+    env = gym.make(env_id, obs_mode="state")
+    labels = env.unwrapped.action_labels
+    if isinstance(env.action_space, gym.spaces.Discrete):
+        assert labels is not None and len(labels) == env.action_space.n
+        assert len(set(labels)) == len(labels)
+    else:
+        assert labels is None
+    env.close()
