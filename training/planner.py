@@ -24,6 +24,7 @@ import torch
 from training.model import Gaussian, kl_divergence
 
 LOG_2PI_E = math.log(2 * math.pi * math.e)
+DECODE_BATCH = 2048  # images per decoder call when a level's steps are decoded together
 
 
 @dataclasses.dataclass
@@ -151,8 +152,7 @@ class Planner:
             preference = Gaussian(self.preference.mean.expand_as(state_stats.mean),
                                   self.preference.std.expand_as(state_stats.std))
             risk = kl_divergence(state_stats, preference)
-            entropy, means, variance = self._ambiguity(steps.flatten(0, 1),
-                                                       config.horizon * branches)
+            entropy, means, variance = self._ambiguity_in_chunks(steps, branches)
             risk, entropy = _per_branch(risk, branches), _per_branch(entropy, branches)
             ambiguity = entropy / config.rho
             levels.append(
@@ -183,6 +183,17 @@ class Planner:
             probabilities = torch.softmax(-config.gamma * root, 0)
             choice = int(torch.multinomial(probabilities, 1, generator=self.generator))
         return Plan(root, choice, levels)
+
+    def _ambiguity_in_chunks(self, steps: torch.Tensor, branches: int):
+        """:meth:`_ambiguity` of (K * branches, N, S) states, a few steps per call for images so
+        that one decoder batch stays near ``DECODE_BATCH`` images."""
+        per_step = branches * self.config.samples
+        chunk = self.config.horizon
+        if getattr(self.model, "is_image", False):
+            chunk = max(1, DECODE_BATCH // per_step)
+        parts = [self._ambiguity(part.flatten(0, 1), len(part))
+                 for part in steps.split(chunk * branches)]
+        return tuple(torch.cat(values) for values in zip(*parts, strict=True))
 
     def _ambiguity(self, flat_states: torch.Tensor, branches: int):
         """Per-branch ambiguity (before 1/rho), the mean predicted observation and the

@@ -143,3 +143,29 @@ def test_levels_report_the_spread_that_the_ambiguity_is_the_entropy_of():
     # the belief spreads as it is rolled forward, so later steps are less certain
     variance = plan.levels[0]["observation_variance"]
     assert bool((variance[:, -1] > variance[:, 0]).all())
+
+
+def test_decoding_a_levels_steps_in_chunks_changes_nothing(monkeypatch):
+    import gymnasium as gym
+    import numpy as np
+
+    import training.planner as planner_module
+    from training.model import ModelConfig, StateSpaceModel
+
+    torch.manual_seed(3)
+    model = StateSpaceModel(gym.spaces.Box(0, 255, (16, 16, 3), np.uint8), gym.spaces.Discrete(3),
+                            ModelConfig(state_size=4, hidden_size=16, hidden_layers=1,
+                                        image_size=16, encoder_channels=(4, 8),
+                                        decoder_channels=(8, 4), encoder_hidden=16)).eval()
+    preference = Gaussian(torch.zeros(4), torch.ones(4))
+    config = PlannerConfig(horizon=4, depth=2, samples=2, rho=1e-4)
+    plans = []
+    for batch in (10_000, 5):  # all steps at once; fewer images than one step's per call
+        monkeypatch.setattr(planner_module, "DECODE_BATCH", batch)
+        torch.manual_seed(4)
+        plans.append(Planner(model, discrete_policies(3), preference, config).plan(
+            torch.zeros(2, 4)))
+    assert torch.allclose(plans[0].G, plans[1].G)
+    for whole, chunked in zip(plans[0].levels, plans[1].levels, strict=True):
+        assert torch.allclose(whole["observation_means"], chunked["observation_means"])
+        assert whole["observation_means"].shape[:2] == whole["risk"].shape
