@@ -22,12 +22,10 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1]))
-
-import tasks  # noqa: E402
-from training.agent import ActiveInferenceAgent, preference_from_demonstration  # noqa: E402
-from training.planner import PlannerConfig  # noqa: E402
-from training.trainer import load_model  # noqa: E402
+import tasks
+from training.agent import ActiveInferenceAgent, preference_from_demonstration
+from training.planner import PlannerConfig
+from training.trainer import load_model
 
 
 def _mean(values) -> float:
