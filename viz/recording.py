@@ -440,6 +440,7 @@ def camera_view(env: gym.Env, observation) -> dict:
     """``log_scene`` keywords for ``env``'s observation camera and, when the observation is
     that camera's picture (or holds one), the picture."""
     values = observation.values() if isinstance(observation, dict) else [observation]
-    image = next((np.asarray(v) for v in values if np.asarray(v).dtype == np.uint8
-                  and np.asarray(v).ndim == 3 and np.asarray(v).shape[-1] == 3), None)
+    arrays = (np.asarray(value) for value in values)
+    image = next((a for a in arrays if a.dtype == np.uint8 and a.ndim == 3 and a.shape[-1] == 3),
+                 None)
     return {"camera": getattr(env.unwrapped, "observation_camera", None) or None, "image": image}
