@@ -1,8 +1,8 @@
 """The testbed's tasks, registered as Gymnasium ids when this package is imported.
 
 Registration uses string entry points, so no task module (and no MuJoCo) is
-imported until ``gymnasium.make``. Both ``import tasks; gymnasium.make("testbed/MountainCar-v0")``
-and ``gymnasium.make("tasks:testbed/MountainCar-v0")`` work.
+imported until ``gymnasium.make``. Both ``import tasks; gymnasium.make("testbed/MountainCar-v1")``
+and ``gymnasium.make("tasks:testbed/MountainCar-v1")`` work.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import testbed  # noqa: F401  (chooses the GL backend before any task imports mu
 #: Every registered id with a one-line description, in the order ``testbed list`` shows.
 DESCRIPTIONS: dict[str, str] = {}
 
-#: The random start velocity range of MountainCarRandomVelocity-v0, in units/s.
+#: The random start velocity range of MountainCarRandomVelocity-v1, in units/s.
 RANDOM_VELOCITY_RANGE = (-3.0, 3.0)
 
 
@@ -26,13 +26,13 @@ def _register(env_id: str, entry_point: str, description: str, max_episode_steps
                            kwargs=kwargs)
 
 
-_register("testbed/MountainCar-v0", "tasks.mountain_car:MountainCarEnv",
+_register("testbed/MountainCar-v1", "tasks.mountain_car:MountainCarEnv",
           "Underactuated car on a sin(3x) hill; throttle left/right; starts at rest", 200)
-_register("testbed/MountainCarRandomVelocity-v0", "tasks.mountain_car:MountainCarEnv",
+_register("testbed/MountainCarRandomVelocity-v1", "tasks.mountain_car:MountainCarEnv",
           "Mountain car starting with a random velocity in "
           f"[{RANDOM_VELOCITY_RANGE[0]}, {RANDOM_VELOCITY_RANGE[1]}] units/s", 200,
           initial_velocity_range=RANDOM_VELOCITY_RANGE)
-_register("testbed/MountainCarContinuous-v0", "tasks.mountain_car:MountainCarEnv",
+_register("testbed/MountainCarContinuous-v1", "tasks.mountain_car:MountainCarEnv",
           "Mountain car with a continuous throttle in [-1, 1]", 200, continuous=True)
 _register("testbed/Racing-v0", "tasks.racing:RacingEnv",
           "Top-down racing on a new random closed track each reset; steer, gas, brake", 1000)

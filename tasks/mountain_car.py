@@ -49,10 +49,12 @@ def hill_slope(x):
 class MountainCarConfig:
     """Physical constants of the scene; the defaults are the calibrated task."""
 
-    motor_gear: float = 0.13  # N m per unit of throttle on each wheel (about 0.37 g of thrust)
-    frame_skip: int = 6  # 0.005 s physics steps, so the agent acts every 0.03 s
-    wall_clearance: float = 0.09  # m, wall face to the car centre at x = -1.2; under the car's
-    # smallest half-extent in any pose, so x >= -1.2 even after a crash
+    motor_gear: float = 0.17  # N m per unit of throttle on each wheel (about 0.53 g of thrust)
+    frame_skip: int = 20  # 0.0015 s physics steps, so the agent acts every 0.03 s
+    wall_clearance: float = 0.31  # m along the road, from the road point at x = -1.2 to the
+    # buffer stop: the car's half-length (0.21 m) plus 0.1 m, because on this slope the
+    # chassis centre sits 0.09 m above the road and so 0.11 m (along it) right of its contact;
+    # the car stops with its centre just inside x >= -1.2
 
 
 def default_config() -> MountainCarConfig:
@@ -172,8 +174,16 @@ def build_scene(config: MountainCarConfig) -> mjcf.RootElement:
     arena.worldbody.add("geom", name="hill_visual", type="mesh", mesh="hill_visual",
                         material="hill", contype=0, conaffinity=0)
     wall = arena.find("geom", "left_wall")
-    wall_x = MIN_POSITION * METRES_PER_UNIT - config.wall_clearance - wall.size[0]
-    wall.pos = [wall_x, 0, hill_height(MIN_POSITION) * METRES_PER_UNIT + 1.2]
+    slope = float(hill_slope(MIN_POSITION))
+    along = np.array([-1.0, -slope]) / math.hypot(1.0, slope)  # up the road, leftwards
+    normal = np.array([-along[1], along[0]]) * -1.0  # out of the ground
+    road = np.array([MIN_POSITION, hill_height(MIN_POSITION)]) * METRES_PER_UNIT
+    half_thickness, half_height = float(wall.size[0]), float(wall.size[2])
+    centre = (road + along * (config.wall_clearance + half_thickness)
+              + normal * (half_height - 0.1))  # 0.1 m of it below the road
+    pitch = -math.atan(slope)
+    wall.pos = [centre[0], 0, centre[1]]
+    wall.quat = [math.cos(pitch / 2), 0, math.sin(pitch / 2), 0]
     flag = arena.find("body", "flag")
     flag.pos = [GOAL_POSITION * METRES_PER_UNIT, 0,
                 hill_height(GOAL_POSITION) * METRES_PER_UNIT]

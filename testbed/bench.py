@@ -283,7 +283,7 @@ def recording_rows(repeats: int, cpu: str, steps: int = 40, pixel_steps: int = 1
     torch.manual_seed(0)
     rows = []
     try:
-        env = gym.make("testbed/MountainCar-v0")
+        env = gym.make("testbed/MountainCar-v1")
         model = StateSpaceModel(env.observation_space, env.action_space, ModelConfig()).eval()
         agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(4), torch.ones(4)),
                                      env.action_space, PlannerConfig(30, 3, 100))

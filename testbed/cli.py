@@ -17,9 +17,9 @@ import numpy as np
 EXAMPLES = """examples:
   testbed list
   testbed info
-  testbed render testbed/MountainCar-v0 --policy expert --steps 200 --out car.gif
+  testbed render testbed/MountainCar-v1 --policy expert --steps 200 --out car.gif
   testbed bench --json
-  testbed generate testbed/MountainCar-v0 --episodes 100 --policy switching --seed 0 \
+  testbed generate testbed/MountainCar-v1 --episodes 100 --policy switching --seed 0 \
       --workers 2 --out data/mc-switching
   testbed dataset info data/mc-switching
   testbed demo --out runs/demo
@@ -122,7 +122,7 @@ def cmd_bench(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import bench
 
-    env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v0"])]
+    env_ids = [_check_env_id(e) for e in (args.env or ["testbed/MountainCar-v1"])]
     rows = bench.run(env_ids, steps=args.steps, repeats=args.repeats,
                      memory_resets=args.memory_resets, dataset_episodes=args.dataset_episodes,
                      training=args.training, planner=args.planner, recording=args.recording)
@@ -503,7 +503,7 @@ def cmd_demo(args) -> None:
     out = pathlib.Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise CommandError(f"{out} is not empty; pass --overwrite or another --out")
-    env_id = "testbed/MountainCar-v0"
+    env_id = "testbed/MountainCar-v1"
     data, run = out / "data", out / "model"
     if run.exists():
         import shutil
@@ -525,9 +525,9 @@ def cmd_demo(args) -> None:
     summary = json.loads((out / "run-summary.json").read_text())
     print(f"demo: success rate {summary['success_rate']:.2f} over {summary['episodes']} "
           f"episodes (the paper's target is 0.9; see README, 'What is not solved yet')")
-    print("full protocol: testbed generate testbed/MountainCar-v0 --episodes 100 --policy "
-          "switching --out data/mc && testbed train testbed/MountainCar-v0 --data data/mc --out "
-          "runs/mc --preset cpu --minutes 10 && testbed run testbed/MountainCar-v0 --model "
+    print("full protocol: testbed generate testbed/MountainCar-v1 --episodes 100 --policy "
+          "switching --out data/mc && testbed train testbed/MountainCar-v1 --data data/mc --out "
+          "runs/mc --preset cpu --minutes 10 && testbed run testbed/MountainCar-v1 --model "
           "runs/mc --from-expert --episodes 100 --explain")
 
 
@@ -548,7 +548,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.set_defaults(run=cmd_info)
 
     sub = commands.add_parser("render", help="render one episode to a GIF or MP4",
-                              epilog="example: testbed render testbed/MountainCar-v0 "
+                              epilog="example: testbed render testbed/MountainCar-v1 "
                                      "--policy expert --steps 200 --out car.mp4")
     sub.add_argument("env_id")
     sub.add_argument("--policy", choices=POLICIES, default="expert")
@@ -581,7 +581,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub = commands.add_parser(
         "generate", help="record rollouts into a Minari dataset (parallel, resumable)",
-        epilog="example: testbed generate testbed/MountainCar-v0 --episodes 100 "
+        epilog="example: testbed generate testbed/MountainCar-v1 --episodes 100 "
                "--policy switching --seed 0 --workers 2 --out data/mc")
     sub.add_argument("env_id")
     sub.add_argument("--episodes", type=_positive, required=True)
@@ -624,7 +624,7 @@ def build_parser() -> argparse.ArgumentParser:
     from training import PRESETS
 
     sub = commands.add_parser("train", help="train the state-space model on a dataset",
-                              epilog="example: testbed train testbed/MountainCar-v0 "
+                              epilog="example: testbed train testbed/MountainCar-v1 "
                                      "--data data/mc --out runs/mc --preset paper --minutes 10")
     sub.add_argument("env_id")
     sub.add_argument("--data", required=True, help="dataset folder (testbed generate)")
@@ -654,7 +654,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sub = commands.add_parser(
         "run", help="act by active inference with a trained model",
-        epilog="example: testbed run testbed/MountainCar-v0 --model runs/mc --from-expert "
+        epilog="example: testbed run testbed/MountainCar-v1 --model runs/mc --from-expert "
                "--episodes 100 --explain")
     sub.add_argument("env_id")
     sub.add_argument("--model", required=True, help="run folder of testbed train")

@@ -25,7 +25,7 @@ import numpy as np
 
 from testbed.faults import fault_point
 
-TASKS = {"mountain-car": "testbed/MountainCar-v0", "racing": "testbed/RacingDiscrete-v0"}
+TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -234,14 +234,16 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     protocol = PROTOCOLS[task, preset]
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    manifest = {"task": task, "preset": preset, "seeds": seeds,
+    manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
                 "protocol": dataclasses.asdict(protocol)}
     manifest_path = out / "experiment.json"
     if manifest_path.is_file():
         previous = json.loads(manifest_path.read_text())
-        if {k: previous.get(k) for k in ("task", "preset")} != {"task": task, "preset": preset}:
+        identity = ("task", "env_id", "preset")  # a new env version invalidates old cells
+        if {k: previous.get(k) for k in identity} != {k: manifest[k] for k in identity}:
             raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
-                             "experiment; use another --out")
+                             f"experiment on {previous.get('env_id', 'an older env version')}, "
+                             f"not {manifest['env_id']}; use another --out")
     manifest_path.write_text(json.dumps(manifest, indent=1))
     unknown = set(agents or ()) - set(protocol.agents)
     if unknown:

@@ -36,7 +36,7 @@ def test_info_reports_the_gl_renderer(capsys):
 @pytest.mark.parametrize("suffix", [".gif", ".mp4"])
 def test_render_writes_a_video_of_the_episode(tmp_path, capsys, suffix):
     out = tmp_path / f"car{suffix}"
-    assert main(["render", "testbed/MountainCar-v0", "--policy", "switching", "--steps", "12",
+    assert main(["render", "testbed/MountainCar-v1", "--policy", "switching", "--steps", "12",
                  "--size", "48x64", "--quality", "fast", "--out", str(out)]) == 0
     frames = iio.imread(out, index=None)
     assert frames.shape[1:3] == (48, 64)
@@ -47,7 +47,7 @@ def test_render_writes_a_video_of_the_episode(tmp_path, capsys, suffix):
 
 @pytest.mark.parametrize(("argv", "message"), [
     (["render", "testbed/Nope-v0", "--out", "x.gif"], "unknown environment id"),
-    (["render", "testbed/MountainCar-v0", "--out", "x.avi"], "must end in .gif or .mp4"),
+    (["render", "testbed/MountainCar-v1", "--out", "x.avi"], "must end in .gif or .mp4"),
 ])
 def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monkeypatch):
     monkeypatch.chdir(tmp_path)
@@ -56,11 +56,11 @@ def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monk
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("argv", [["render", "testbed/MountainCar-v0", "--out", "x.gif",
+@pytest.mark.parametrize("argv", [["render", "testbed/MountainCar-v1", "--out", "x.gif",
                                    "--steps", "0"],
-                                  ["render", "testbed/MountainCar-v0", "--out", "x.gif",
+                                  ["render", "testbed/MountainCar-v1", "--out", "x.gif",
                                    "--size", "3x3"],
-                                  ["render", "testbed/MountainCar-v0", "--out", "x.gif",
+                                  ["render", "testbed/MountainCar-v1", "--out", "x.gif",
                                    "--policy", "greedy"]])
 def test_argument_types_are_checked_before_any_work(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
@@ -75,21 +75,21 @@ def test_bench_json_rows_have_name_unit_median(capsys):
     rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
     names = [row["name"] for row in rows]
     assert "gymnasium/MountainCar-v0 state" in names
-    assert "testbed/MountainCar-v0 pixels 64x64" in names
-    assert "testbed/MountainCar-v0 pixels 96x96" in names
-    assert "testbed/MountainCar-v0 generate, pixels, 2 worker(s)" in names
+    assert "testbed/MountainCar-v1 pixels 64x64" in names
+    assert "testbed/MountainCar-v1 pixels 96x96" in names
+    assert "testbed/MountainCar-v1 generate, pixels, 2 worker(s)" in names
     for row in rows:
         assert {"name", "unit", "median"} <= set(row)
         assert row["median"] > 0 or row["unit"] == "MB"
-    pixel_row = next(row for row in rows if row["name"] == "testbed/MountainCar-v0 pixels 64x64")
+    pixel_row = next(row for row in rows if row["name"] == "testbed/MountainCar-v1 pixels 64x64")
     assert pixel_row["geoms"] > 0 and pixel_row["lights"] >= 1 and pixel_row["renderer"]
 
 
 def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     data, run = tmp_path / "data", tmp_path / "run"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "6", "--max-steps", "40",
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "6", "--max-steps", "40",
                  "--obs-mode", "state", "--out", str(data)]) == 0
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 0
     assert (run / "checkpoint.pt").is_file() and (run / "metrics.jsonl").is_file()
     capsys.readouterr()
@@ -99,10 +99,10 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert result["open_loop_mse"]["1"] is not None
     assert set(result["baseline_mse"]["30"]) == {"hold_last_filtered", "constant_velocity"}
     # a dataset of another task, and a second run into the same folder, are refused
-    assert main(["train", "testbed/MountainCarContinuous-v0", "--data", str(data), "--out",
+    assert main(["train", "testbed/MountainCarContinuous-v1", "--data", str(data), "--out",
                  str(tmp_path / "other"), "--preset", "debug"]) == 2
-    assert "was recorded from testbed/MountainCar-v0" in capsys.readouterr().err
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+    assert "was recorded from testbed/MountainCar-v1" in capsys.readouterr().err
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 2
     assert "--resume" in capsys.readouterr().err
 
@@ -119,7 +119,7 @@ def test_bench_gives_the_process_its_cores_back():
 def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, capsys):
     _, run = _debug_run(tmp_path, "state", 4, 30)
     capsys.readouterr()
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
                  "--K", "3", "--D", "2", "--N", "8", "--explain", "--reset-option",
                  "position=-0.5"]) == 0
     output = capsys.readouterr().out
@@ -132,12 +132,12 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert (run / "preference.json").is_file()
     assert (run / "training.png").stat().st_size > 1000  # written by train
     assert (run / "first-decision-rho0.1.png").stat().st_size > 1000  # by --explain
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--strip",
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
     assert "need a pixel model" in capsys.readouterr().err
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--rho", "0"]) == 2
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--rho", "0"]) == 2
     assert "rho must be" in capsys.readouterr().err
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--reset-option",
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--reset-option",
                  "position"]) == 2
     assert "--reset-option expects key=value" in capsys.readouterr().err
 
@@ -145,9 +145,9 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
 def _debug_run(tmp_path, mode: str, episodes: int, steps: int):
     """A dataset and a ``debug`` model of mountain car in ``mode``: (data, run)."""
     data, run = tmp_path / "data", tmp_path / "run"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", str(episodes),
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", str(episodes),
                  "--max-steps", str(steps), "--obs-mode", mode, "--out", str(data)]) == 0
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out", str(run),
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 0
     return data, run
 
@@ -160,7 +160,7 @@ def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeyp
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
     _, run = _debug_run(tmp_path, "state", 4, 30)
     rrd = tmp_path / "run.rrd"
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
                  "--K", "3", "--D", "2", "--N", "8", "--rrd", str(rrd), "--plan-every", "5"]) == 0
     rows = Counter()
     for chunk in RrdReader(rrd).stream():
@@ -211,7 +211,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
 def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):
     _, run = _debug_run(tmp_path, "pixels", 3, 20)
     strip = tmp_path / "strip.gif"
-    assert main(["run", "testbed/MountainCar-v0", "--model", str(run), "--episodes", "1",
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
                  "--K", "2", "--D", "1", "--N", "2", "--strip", str(strip)]) == 0
     frames = iio.imread(strip)
     steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
@@ -226,10 +226,10 @@ def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatc
 
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
     data = tmp_path / "data"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "3", "--max-steps", "20",
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "3", "--max-steps", "20",
                  "--obs-mode", "pixels", "--out", str(data)]) == 0
     rrd = tmp_path / "train.rrd"
-    assert main(["train", "testbed/MountainCar-v0", "--data", str(data), "--out",
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
                  str(tmp_path / "run"), "--preset", "debug", "--rrd", str(rrd)]) == 0
     rows = Counter()
     for chunk in RrdReader(rrd).stream():

@@ -38,6 +38,12 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
     assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
                  "--out", str(out)]) == 2
     assert "holds a racing smoke experiment" in capsys.readouterr().err
+    # cells computed on an older version of the env are not mixed with new ones
+    (out / "experiment.json").write_text(json.dumps(
+        {"task": "mountain-car", "preset": "smoke", "env_id": "testbed/MountainCar-v0"}))
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
+                 "--out", str(out)]) == 2
+    assert "on testbed/MountainCar-v0, not testbed/MountainCar-v1" in capsys.readouterr().err
     assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
                  "--agents", "dqn-cnn", "--out", str(tmp_path / "other")]) == 2
     assert "unknown agents ['dqn-cnn']" in capsys.readouterr().err

@@ -31,7 +31,7 @@ def _rows(path) -> Counter:
                                                      ("pixels", "/real/observation")])
 def test_generate_writes_the_dataset_as_a_recording(tmp_path, capsys, mode, observation_path):
     rrd = tmp_path / "data.rrd"
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "15",
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "2", "--max-steps", "15",
                  "--obs-mode", mode, "--out", str(tmp_path / "data"), "--rrd", str(rrd)]) == 0
     assert "2 episodes, 32 frames" in capsys.readouterr().out
     rows = _rows(rrd)
@@ -42,7 +42,7 @@ def test_generate_writes_the_dataset_as_a_recording(tmp_path, capsys, mode, obse
 
 def test_a_recording_path_must_end_in_rrd(tmp_path, capsys):
     with pytest.raises(SystemExit):
-        main(["generate", "testbed/MountainCar-v0", "--episodes", "1", "--out",
+        main(["generate", "testbed/MountainCar-v1", "--episodes", "1", "--out",
               str(tmp_path / "data"), "--rrd", str(tmp_path / "data.mp4")])
     assert "must end in .rrd" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()

@@ -1,9 +1,15 @@
 <!-- The valley: one heightfield whose elevation the task fills from the classic
-     profile, a wall at the left end, the goal flag and a side-view camera. -->
+     profile, a buffer stop at the left end, the goal flag and a side-view camera. -->
 <mujoco model="mountain_car">
   <include file="../common/visual.xml"/>
   <include file="../common/materials.xml"/>
-  <option timestep="0.005" integrator="implicitfast"/>
+  <!-- Stiff contacts (solref time constant 2 timesteps): MuJoCo's default 0.02 s lets the
+       wheels sink and rebound, which costs the coasting car ~30% of its energy per swing;
+       this costs ~10%. -->
+  <option timestep="0.0015" integrator="implicitfast"/>
+  <default>
+    <geom solref="0.003 1"/>
+  </default>
   <asset>
     <hfield name="hill" nrow="2" ncol="256" size="2.0 0.3 1.8 0.1"/>
   </asset>
@@ -18,7 +24,11 @@
     <!-- Collision only (group 3 is not drawn); the task adds a visual mesh of the same profile. -->
     <geom name="hill" type="hfield" hfield="hill" pos="-0.6 0 0" group="3" rgba="0.3 0.6 0.25 1"
           friction="1.5 0.005 0.0001"/>
-    <geom name="left_wall" type="box" size="0.05 0.3 1.5" pos="-2.6 0 1.5" material="stone"/>
+    <!-- A buffer stop at the left end, its face square to the road (the task places it):
+         the car hits it head-on and stops, as Gymnasium's car does at x = -1.2, instead of
+         being launched up a vertical wall. Frictionless, inelastic (damping ratio 2). -->
+    <geom name="left_wall" type="box" size="0.05 0.3 0.25" material="stone" condim="1"
+          priority="1" solref="0.003 2"/>
     <body name="flag" pos="0.9 0 0">
       <geom name="flag_pole" type="cylinder" size="0.012 0.2" pos="0 0.12 0.2" material="pole"
             contype="0" conaffinity="0"/>

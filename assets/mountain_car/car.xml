@@ -1,4 +1,5 @@
-<!-- A planar car: chassis on two driven wheels. One motor on a fixed tendon turns both
+<!-- A planar car: a long, low chassis (ballast at axle height) on two driven wheels, so
+     it climbs the 53-degree slopes without tipping over. One motor on a fixed tendon turns both
      wheels; its torque limit is set by the task so the car cannot climb the steepest
      part of the hill directly. The root body moves in the x-z plane. -->
 <mujoco model="car">
@@ -9,10 +10,11 @@
     <material name="hub" rgba="0.75 0.75 0.78 1" reflectance="0"/>
   </asset>
   <default>
+    <geom solref="0.003 1"/>
     <default class="wheel">
       <joint type="hinge" axis="0 1 0" damping="0.00002"/>
       <geom type="cylinder" size="0.06 0.09" euler="90 0 0" material="tyre" mass="0.05"
-            friction="1.5 0.005 0.0001" condim="3"/>
+            friction="1.5 0.005 0.0001" condim="3" margin="0.003" gap="0.003"/>
     </default>
     <default class="decor">
       <geom contype="0" conaffinity="0" mass="0"/>
@@ -24,16 +26,17 @@
       <joint name="slide_z" type="slide" axis="0 0 1"/>
       <joint name="pitch" type="hinge" axis="0 1 0"/>
       <!-- The chassis collides too, so a car that flips over rests on its roof. -->
-      <geom name="chassis" type="box" size="0.15 0.08 0.035" material="paint_red" mass="1"/>
+      <geom name="chassis" type="box" size="0.2 0.08 0.03" material="paint_red" mass="0.25"/>
+      <geom name="ballast" class="decor" type="box" size="0.12 0.06 0.015" pos="0 0 -0.02" mass="0.75" rgba="0.2 0.2 0.2 1"/>
       <geom name="cabin" class="decor" type="box" size="0.07 0.075 0.03" pos="-0.02 0 0.06"
             material="paint_blue"/>
-      <body name="rear_wheel" pos="-0.1 0 -0.035">
+      <body name="rear_wheel" pos="-0.15 0 -0.03">
         <joint name="rear_wheel" class="wheel"/>
         <geom name="rear_wheel" class="wheel"/>
         <geom name="rear_hub" class="decor" type="cylinder" size="0.025 0.092" euler="90 0 0"
               material="hub"/>
       </body>
-      <body name="front_wheel" pos="0.1 0 -0.035">
+      <body name="front_wheel" pos="0.15 0 -0.03">
         <joint name="front_wheel" class="wheel"/>
         <geom name="front_wheel" class="wheel"/>
         <geom name="front_hub" class="decor" type="cylinder" size="0.025 0.092" euler="90 0 0"

@@ -60,13 +60,13 @@ def test_any_action_is_taken_or_refused_with_a_message_and_the_state_survives(
 
 
 @pytest.mark.parametrize(("env_id", "kwargs", "message"), [
-    ("testbed/MountainCar-v0", {"obs_mode": "lidar"}, "unknown obs_mode"),
-    ("testbed/MountainCar-v0", {"image_size": 3}, "image_size"),
-    ("testbed/MountainCar-v0", {"image_size": (64, 64, 3)}, "image_size"),
-    ("testbed/MountainCar-v0", {"render_mode": "depth_array"}, "render_mode"),
-    ("testbed/MountainCar-v0", {"render_quality": "ultra"}, "render_quality"),
-    ("testbed/MountainCar-v0", {"position_noise": -1.0}, "position_noise"),
-    ("testbed/MountainCar-v0", {"initial_position_range": (0.5, -0.5)}, "initial_position_range"),
+    ("testbed/MountainCar-v1", {"obs_mode": "lidar"}, "unknown obs_mode"),
+    ("testbed/MountainCar-v1", {"image_size": 3}, "image_size"),
+    ("testbed/MountainCar-v1", {"image_size": (64, 64, 3)}, "image_size"),
+    ("testbed/MountainCar-v1", {"render_mode": "depth_array"}, "render_mode"),
+    ("testbed/MountainCar-v1", {"render_quality": "ultra"}, "render_quality"),
+    ("testbed/MountainCar-v1", {"position_noise": -1.0}, "position_noise"),
+    ("testbed/MountainCar-v1", {"initial_position_range": (0.5, -0.5)}, "initial_position_range"),
     ("testbed/Racing-v0", {"view_size": 0.0}, "view_size"),
     ("testbed/Racing-v0", {"action_set": "wheel"}, "action_set"),
     ("testbed/Warehouse-v0", {"reward": "gold"}, "reward"),

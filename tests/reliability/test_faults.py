@@ -30,7 +30,7 @@ def _cli(*argv, fault=None, cwd=None):
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     data = tmp_path_factory.mktemp("faults") / "data"
-    result = _cli("generate", "testbed/MountainCar-v0", "--episodes", "4", "--max-steps", "40",
+    result = _cli("generate", "testbed/MountainCar-v1", "--episodes", "4", "--max-steps", "40",
                   "--obs-mode", "state", "--out", str(data))
     assert result.returncode == 0, result.stderr
     return data
@@ -43,7 +43,7 @@ def _weights(run):
 
 def test_train_killed_mid_run_resumes_to_the_uninterrupted_weights(dataset, tmp_path):
     straight, killed = tmp_path / "straight", tmp_path / "killed"
-    common = ["train", "testbed/MountainCar-v0", "--data", str(dataset), "--preset", "debug"]
+    common = ["train", "testbed/MountainCar-v1", "--data", str(dataset), "--preset", "debug"]
     assert _cli(*common, "--out", str(straight)).returncode == 0
     crashed = _cli(*common, "--out", str(killed), fault="train-step:30")
     assert crashed.returncode == -9  # SIGKILL after step 30; the checkpoint of step 20 is there
@@ -56,7 +56,7 @@ def test_train_killed_mid_run_resumes_to_the_uninterrupted_weights(dataset, tmp_
 def test_truncated_corrupted_and_foreign_checkpoints_are_refused_and_left_alone(dataset,
                                                                                  tmp_path):
     run = tmp_path / "run"
-    assert _cli("train", "testbed/MountainCar-v0", "--data", str(dataset), "--preset", "debug",
+    assert _cli("train", "testbed/MountainCar-v1", "--data", str(dataset), "--preset", "debug",
                 "--out", str(run)).returncode == 0
     checkpoint = run / "checkpoint.pt"
     good = checkpoint.read_bytes()
@@ -108,11 +108,11 @@ def test_a_full_disk_gives_a_clear_error_and_keeps_the_earlier_dataset(tmp_path)
         pytest.skip("needs root and tmpfs to make a small disk")
     try:
         small = disk / "small"
-        assert _cli("generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "20",
+        assert _cli("generate", "testbed/MountainCar-v1", "--episodes", "2", "--max-steps", "20",
                     "--obs-mode", "state", "--out", str(small)).returncode == 0
         digest = {p: hashlib.sha256(p.read_bytes()).hexdigest()
                   for p in small.rglob("*") if p.is_file()}
-        full = _cli("generate", "testbed/MountainCar-v0", "--episodes", "40", "--obs-mode",
+        full = _cli("generate", "testbed/MountainCar-v1", "--episodes", "40", "--obs-mode",
                     "pixels", "--out", str(disk / "big"))
         assert full.returncode != 0
         assert "no space left" in full.stderr.lower() and full.returncode == 2
@@ -130,7 +130,7 @@ def test_making_and_closing_environments_leaks_no_file_handles():
         return len(os.listdir("/proc/self/fd"))
 
     def cycle():
-        for env_id in ("testbed/MountainCar-v0", "testbed/Racing-v0", "testbed/Warehouse-v0"):
+        for env_id in ("testbed/MountainCar-v1", "testbed/Racing-v0", "testbed/Warehouse-v0"):
             env = gym.make(env_id, obs_mode="pixels", render_mode="rgb_array",
                            render_size=(32, 32))
             env.reset(seed=0)
@@ -147,7 +147,7 @@ def test_making_and_closing_environments_leaks_no_file_handles():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("env_id", ["testbed/MountainCar-v0", "testbed/Racing-v0",
+@pytest.mark.parametrize("env_id", ["testbed/MountainCar-v1", "testbed/Racing-v0",
                                     "testbed/Warehouse-v0"])
 def test_ten_thousand_resets_and_renders_stay_within_20_mb(env_id):
     from testbed.bench import memory_growth
@@ -177,7 +177,7 @@ def test_a_long_agent_run_does_not_slow_down():
     from training.agent import ActiveInferenceAgent
     from training.model import Gaussian, ModelConfig, StateSpaceModel
 
-    env = gym.make("testbed/MountainCar-v0")
+    env = gym.make("testbed/MountainCar-v1")
     model = StateSpaceModel(env.observation_space, env.action_space, ModelConfig())
     agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(4), torch.ones(4)),
                                  env.action_space)

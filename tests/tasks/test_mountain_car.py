@@ -23,18 +23,20 @@ def _episode(env, act, steps, **reset_options):
 
 
 def test_car_is_moved_only_by_motor_gravity_and_contacts():
-    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
     physics = env.unwrapped.physics
     env.reset(seed=0)
     touching = []
     for _ in range(150):
-        env.step(tasks.expert_action(env))
+        *_, terminated, _, _ = env.step(tasks.expert_action(env))
         assert not physics.has_external_forces()
         touching.append(physics.wheels_on_hill())
+        if terminated:
+            break
     # Fast over the convex crest the car may leave the road briefly, as a real one would.
     assert np.mean(np.array(touching) >= 1) > 0.8
     # At rest in the valley with the motor idle, both wheels sit on the hill and the car stays.
-    continuous = gym.make("testbed/MountainCarContinuous-v0", obs_mode="state")
+    continuous = gym.make("testbed/MountainCarContinuous-v1", obs_mode="state")
     continuous.reset(seed=0, options={"position": VALLEY_POSITION})
     for _ in range(100):
         _, _, _, _, info = continuous.step(np.zeros(1, dtype=np.float32))
@@ -43,7 +45,7 @@ def test_car_is_moved_only_by_motor_gravity_and_contacts():
 
 
 def test_motor_drives_the_car_both_ways():
-    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
     for action, sign in ((1, 1.0), (0, -1.0)):
         env.reset(seed=0, options={"position": VALLEY_POSITION})
         for _ in range(15):
@@ -52,7 +54,7 @@ def test_motor_drives_the_car_both_ways():
 
 
 def test_full_throttle_right_from_rest_in_the_valley_never_reaches_the_goal():
-    env = gym.make("testbed/MountainCar-v0", obs_mode="state", max_episode_steps=500)
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state", max_episode_steps=500)
     reached, info = _episode(env, lambda: 1, 500, position=VALLEY_POSITION)
     assert reached is None
     assert info["position"] < GOAL_POSITION - 0.3
@@ -60,13 +62,15 @@ def test_full_throttle_right_from_rest_in_the_valley_never_reaches_the_goal():
 
 @pytest.mark.parametrize("start", np.linspace(-0.6, -0.4, 11).round(3).tolist())
 def test_energy_pumping_demonstrator_reaches_the_goal_within_200_steps(start):
-    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
     reached, info = _episode(env, lambda: tasks.expert_action(env), 200, position=start)
     assert reached is not None and info["success"]
 
 
-def test_switching_random_agent_succeeds_sometimes_but_not_mostly():
-    env = gym.make("testbed/MountainCar-v0", obs_mode="state")
+def test_switching_random_agent_succeeds_about_as_often_as_on_gymnasiums_continuous_car():
+    """Gymnasium's MountainCarContinuous with actions +-1 lets this agent reach the top in
+    52% of 200-step episodes (README); the calibrated car should be comparable."""
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
     successes = 0
     for episode in range(100):
         act = make_policy("switching", env, seed=episode)
@@ -76,11 +80,25 @@ def test_switching_random_agent_succeeds_sometimes_but_not_mostly():
             if terminated or truncated:
                 break
         successes += terminated
-    assert 0 < successes < 50
+    assert 30 <= successes <= 70
+
+
+@pytest.mark.parametrize("start", [-0.6, -0.5, -0.4])
+def test_one_swing_reaches_the_flag_within_the_papers_planning_horizon(start):
+    """Thirty steps left then right (a branch of the K=30, D=3 tree) reaches the flag within
+    90 steps, where throttling right all the way does not."""
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
+    for plan, reaches in (((0,) * 30 + (1,) * 60, True), ((1,) * 90, False)):
+        env.reset(seed=0, options={"position": start})
+        for action in plan:
+            _, _, terminated, _, _ = env.step(action)
+            if terminated:
+                break
+        assert terminated == reaches, (start, plan[0])
 
 
 def test_random_start_velocity_lets_some_starts_at_minus_half_reach_the_goal_throttling_right():
-    env = gym.make("testbed/MountainCarRandomVelocity-v0", obs_mode="state")
+    env = gym.make("testbed/MountainCarRandomVelocity-v1", obs_mode="state")
     outcomes, speeds = [], []
     for seed in range(40):
         observation, info = env.reset(seed=seed, options={"position": -0.5})
@@ -96,7 +114,7 @@ def test_random_start_velocity_lets_some_starts_at_minus_half_reach_the_goal_thr
 
 
 def test_crashing_into_the_wall_at_full_start_speed_keeps_the_state_inside_its_space():
-    env = gym.make("testbed/MountainCarRandomVelocity-v0", obs_mode="state")
+    env = gym.make("testbed/MountainCarRandomVelocity-v1", obs_mode="state")
     for seed in range(30):
         observation, _ = env.reset(seed=seed)
         for step in range(200):
@@ -107,7 +125,7 @@ def test_crashing_into_the_wall_at_full_start_speed_keeps_the_state_inside_its_s
 
 
 def test_noisy_position_has_the_configured_noise():
-    env = gym.make("testbed/MountainCar-v0", position_noise=0.05)
+    env = gym.make("testbed/MountainCar-v1", position_noise=0.05)
     observation, info = env.reset(seed=0, options={"position": VALLEY_POSITION})
     errors = [observation[0] - info["position"]]
     for _ in range(199):
@@ -126,12 +144,12 @@ def test_noisy_position_has_the_configured_noise():
 ])
 def test_bad_environment_arguments_are_rejected_clearly(kwargs, message):
     with pytest.raises(ValueError, match=message):
-        gym.make("testbed/MountainCar-v0", **kwargs)
+        gym.make("testbed/MountainCar-v1", **kwargs)
 
 
 @pytest.mark.parametrize("action", [2, -1, 1.0, "left", np.array([1, 0]), True])
 def test_bad_discrete_actions_are_rejected(action):
-    env = gym.make("testbed/MountainCar-v0")
+    env = gym.make("testbed/MountainCar-v1")
     env.reset(seed=0)
     with pytest.raises(ValueError, match="invalid action"):
         env.step(action)
@@ -145,7 +163,7 @@ def test_bad_discrete_actions_are_rejected(action):
     ("fast", "expected numbers"),
 ])
 def test_bad_continuous_actions_are_rejected(action, message):
-    env = gym.make("testbed/MountainCarContinuous-v0")
+    env = gym.make("testbed/MountainCarContinuous-v1")
     env.reset(seed=0)
     before = env.unwrapped.physics.data.qpos.copy()
     with pytest.raises(ValueError, match=message):
@@ -153,7 +171,7 @@ def test_bad_continuous_actions_are_rejected(action, message):
     np.testing.assert_array_equal(env.unwrapped.physics.data.qpos, before)
 
 
-_CONTINUOUS = gym.make("testbed/MountainCarContinuous-v0", obs_mode="state")  # shared by examples
+_CONTINUOUS = gym.make("testbed/MountainCarContinuous-v1", obs_mode="state")  # shared by examples
 
 
 @settings(max_examples=60, deadline=None)

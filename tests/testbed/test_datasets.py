@@ -13,7 +13,7 @@ from testbed import datasets
 from testbed.cli import main
 
 REQUEST = datasets.GenerationRequest(
-    "testbed/MountainCar-v0",
+    "testbed/MountainCar-v1",
     episodes=6,
     policy="switching",
     seed=3,
@@ -66,12 +66,12 @@ def test_dataset_loads_with_minaris_own_api_and_holds_ground_truth(reference):
     metadata = json.loads((reference / "metadata.json").read_text())
     assert metadata["testbed"]["request"]["policy"] == "switching"
     assert metadata["testbed"]["package_version"] and metadata["testbed"]["renderer"]
-    assert dataset.recover_environment().spec.id == "testbed/MountainCar-v0"
+    assert dataset.recover_environment().spec.id == "testbed/MountainCar-v1"
 
 
 def test_one_and_two_workers_give_identical_pixel_datasets(tmp_path):
     request = datasets.GenerationRequest(
-        "testbed/MountainCar-v0",
+        "testbed/MountainCar-v1",
         4,
         "random",
         11,
@@ -222,7 +222,7 @@ def test_ray_on_a_local_instance_gives_the_same_dataset(reference, tmp_path):
 
 def test_a_relative_output_folder_works(tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
-    assert main(["generate", "testbed/MountainCar-v0", "--episodes", "2", "--max-steps", "10",
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "2", "--max-steps", "10",
                  "--obs-mode", "state", "--out", "data/relative"]) == 0
     assert datasets.summarize("data/relative")["episodes"] == 2
 

@@ -10,7 +10,7 @@ from testbed.bench import memory_growth
 
 
 def test_renderer_is_created_lazily_reused_and_closed_twice_safely():
-    env = gym.make("testbed/MountainCar-v0", obs_mode="pixels").unwrapped
+    env = gym.make("testbed/MountainCar-v1", obs_mode="pixels").unwrapped
     assert env._observation_renderer is None
     env.reset(seed=0)
     renderer = env._observation_renderer
@@ -25,20 +25,20 @@ def test_renderer_is_created_lazily_reused_and_closed_twice_safely():
 
 
 def test_many_resets_with_renders_do_not_grow_memory():
-    growth = memory_growth("testbed/MountainCar-v0", 2000, obs_mode="state")
+    growth = memory_growth("testbed/MountainCar-v1", 2000, obs_mode="state")
     assert growth < 20, f"memory grew by {growth:.1f} MB over 2000 resets"
 
 
 def test_making_and_closing_environments_does_not_leak_gl_contexts():
     process = psutil.Process()
     for _ in range(3):
-        env = gym.make("testbed/MountainCar-v0", obs_mode="pixels")
+        env = gym.make("testbed/MountainCar-v1", obs_mode="pixels")
         env.reset(seed=0)
         env.close()
     gc.collect()
     before = process.memory_info().rss
     for _ in range(30):
-        env = gym.make("testbed/MountainCar-v0", obs_mode="pixels")
+        env = gym.make("testbed/MountainCar-v1", obs_mode="pixels")
         env.reset(seed=0)
         env.close()
     gc.collect()
@@ -46,7 +46,7 @@ def test_making_and_closing_environments_does_not_leak_gl_contexts():
 
 
 def test_async_vector_env_with_spawn_renders_in_each_worker():
-    envs = gym.make_vec("testbed/MountainCar-v0", num_envs=2, vectorization_mode="async",
+    envs = gym.make_vec("testbed/MountainCar-v1", num_envs=2, vectorization_mode="async",
                         vector_kwargs={"context": "spawn"}, obs_mode="pixels", image_size=32)
     try:
         observations, infos = envs.reset(seed=[1, 2])

@@ -65,11 +65,11 @@ def test_a_broken_requested_backend_still_allows_state_observations_and_explains
     if probe.stdout.strip() != "None":
         pytest.skip("OSMesa is installed here; this case needs a machine without it")
     code = ("import gymnasium as gym, tasks\n"
-            "env = gym.make('testbed/MountainCar-v0', obs_mode='state'); env.reset(seed=0)\n"
+            "env = gym.make('testbed/MountainCar-v1', obs_mode='state'); env.reset(seed=0)\n"
             "env.step(1); print('state ok')\n"
             "from testbed.gl import RenderBackendError\n"
             "try:\n"
-            "    gym.make('testbed/MountainCar-v0', obs_mode='pixels').reset(seed=0)\n"
+            "    gym.make('testbed/MountainCar-v1', obs_mode='pixels').reset(seed=0)\n"
             "except RenderBackendError as error:\n"
             "    print(error)\n")
     result = _run(code, MUJOCO_GL="osmesa")
