@@ -7,6 +7,7 @@ them, so ``testbed list`` starts fast.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import pathlib
 import sys
@@ -323,7 +324,8 @@ def cmd_run(args) -> None:
 
     env_id = _check_env_id(args.env_id)
     config = planning.PlannerConfig(horizon=args.K, depth=args.D, samples=args.N, rho=args.rho,
-                                    gamma=args.gamma)
+                                    gamma=args.gamma, ambiguity=args.ambiguity,
+                                    selection=args.selection)
     try:
         config.validate()
     except ValueError as error:
@@ -350,7 +352,12 @@ def cmd_run(args) -> None:
         except ValueError as error:
             raise CommandError(str(error)) from error
     else:
-        observations, actions, info = tasks.record_demonstration(env, seed=args.seed + 10_000)
+        # the demonstration runs to the id's own limit, whatever --max-steps says of the agent
+        demonstration_kwargs = {k: v for k, v in env_kwargs.items()
+                                if k not in ("max_episode_steps", "render_mode", "render_size")}
+        with contextlib.closing(gym.make(env_id, **demonstration_kwargs)) as demonstrator_env:
+            observations, actions, info = tasks.record_demonstration(
+                demonstrator_env, seed=args.seed + 10_000)
         if args.preference_kind == "end" and not info.get("success", info["terminated"]):
             raise CommandError("the demonstration did not reach the goal, so its end is no "
                                "preference; pass --preference or --preference-kind first|spread")
@@ -671,6 +678,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--N", type=int, default=100, help="belief samples")
     sub.add_argument("--rho", type=float, default=0.1)
     sub.add_argument("--gamma", type=float, default=1.0)
+    sub.add_argument("--ambiguity", choices=("sample", "expected"), default="sample",
+                     help="entropy of the sampled observations (the paper's) or the "
+                          "likelihood's expected entropy")
+    sub.add_argument("--selection", choices=("argmin", "sample"), default="argmin",
+                     help="the lowest G (the paper's) or a draw from softmax(-gamma G)")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")

@@ -132,6 +132,13 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert (run / "preference.json").is_file()
     assert (run / "training.png").stat().st_size > 1000  # written by train
     assert (run / "first-decision-rho0.1.png").stat().st_size > 1000  # by --explain
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "4", "--max-steps", "3", "--ambiguity",
+                 "expected", "--selection", "sample", "--summary", str(tmp_path / "e.json")]) == 0
+    planner = json.loads((tmp_path / "e.json").read_text())["planner"]
+    assert planner["ambiguity"] == "expected" and planner["selection"] == "sample"
+    # --max-steps caps the agent's episodes, not the demonstration behind the preference
+    assert json.loads((run / "preference.json").read_text())["demonstration_steps"] > 3
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
     assert "need a pixel model" in capsys.readouterr().err
