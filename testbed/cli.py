@@ -510,7 +510,7 @@ def cmd_demo(args) -> None:
     out = pathlib.Path(args.out)
     if out.exists() and any(out.iterdir()) and not args.overwrite:
         raise CommandError(f"{out} is not empty; pass --overwrite or another --out")
-    env_id = "testbed/MountainCar-v1"
+    env_id = DEMO_VARIANTS[args.variant]
     data, run = out / "data", out / "model"
     if run.exists():
         import shutil
@@ -531,11 +531,16 @@ def cmd_demo(args) -> None:
         parsed.run(parsed)
     summary = json.loads((out / "run-summary.json").read_text())
     print(f"demo: success rate {summary['success_rate']:.2f} over {summary['episodes']} "
-          f"episodes (the paper's target is 0.9; see README, 'What is not solved yet')")
-    print("full protocol: testbed generate testbed/MountainCar-v1 --episodes 100 --policy "
-          "switching --out data/mc && testbed train testbed/MountainCar-v1 --data data/mc --out "
-          "runs/mc --preset cpu --minutes 10 && testbed run testbed/MountainCar-v1 --model "
-          "runs/mc --from-expert --episodes 100 --explain")
+          f"episodes of {env_id} (the paper's target is 0.9; README, 'Acting')")
+    print(f"full protocol: testbed generate {env_id} --episodes 100 --policy switching --out "
+          f"data/mc && testbed train {env_id} --data data/mc --out runs/mc --preset cpu "
+          f"--minutes 10 && testbed run {env_id} --model runs/mc --from-expert --episodes 100 "
+          "--explain")
+
+
+#: ``testbed demo --variant``: the paper's two mountain cars (figures 6 and 7).
+DEMO_VARIANTS = {"random-velocity": "testbed/MountainCarRandomVelocity-v1",
+                 "zero-velocity": "testbed/MountainCar-v1"}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -726,6 +731,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--out", default="runs/demo", help="output folder")
     sub.add_argument("--overwrite", action="store_true", help="replace what --out holds")
     sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--variant", choices=sorted(DEMO_VARIANTS), default="random-velocity",
+                     help="start velocity: random in [-3, 3] (the agent solves it) or zero "
+                          "(it does not yet)")
     sub.add_argument("--minutes", type=float, default=6.0, help="training time")
     sub.add_argument("--data-episodes", type=_positive, default=100)
     sub.add_argument("--episodes", type=_positive, default=10, help="agent episodes")

@@ -206,6 +206,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     printed = capsys.readouterr().out
     assert "$ testbed generate" in printed and "$ testbed train" in printed
     assert "demo: success rate" in printed and "full protocol:" in printed
+    assert "$ testbed generate testbed/MountainCarRandomVelocity-v1" in printed  # the default
     summary = json.loads((out / "run-summary.json").read_text())
     assert summary["episodes"] == 1
     frames = iio.imread(out / "agent.mp4")
