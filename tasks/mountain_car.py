@@ -27,11 +27,11 @@ METRES_PER_UNIT = 2.0
 MIN_POSITION, MAX_POSITION = -1.2, 0.6
 VALLEY_POSITION = -math.pi / 6  # the minimum of sin(3x), about -0.524
 GOAL_POSITION = 0.45
-MAX_START_SPEED = 3.0  # units/s; faster starts can throw the car past the wall
+MAX_START_SPEED = 3.0  # units/s; faster starts can throw the car over the buffer stop
 MAX_SPEED = 5.0  # units/s; the hill and motor cannot give more (checked in tests)
 THROTTLE_LEFT, THROTTLE_RIGHT = 0, 1
 GRAVITY = 9.81
-_EXPERT_TURN_POSITION = -1.1  # the demonstrator swings back before the wall at -1.2
+_EXPERT_TURN_POSITION = -1.1  # the demonstrator swings back before the buffer stop at -1.2
 _HILL_CENTRE_X = -0.3  # units; the heightfield spans this +- its half width
 _HILL_HALF_WIDTH = 1.0  # units
 
@@ -268,7 +268,7 @@ class MountainCarEnv(MujocoEnv):
                 "success": position >= GOAL_POSITION}
 
     def expert_action(self):
-        """Energy pumping: throttle along the motion, but turn before hitting the left wall.
+        """Energy pumping: throttle along the motion, but turn before hitting the buffer stop.
 
         It reads the true position and velocity: the demonstrator is privileged.
         """
