@@ -176,7 +176,7 @@ def build_scene(config: MountainCarConfig) -> mjcf.RootElement:
     wall = arena.find("geom", "left_wall")
     slope = float(hill_slope(MIN_POSITION))
     along = np.array([-1.0, -slope]) / math.hypot(1.0, slope)  # up the road, leftwards
-    normal = np.array([-along[1], along[0]]) * -1.0  # out of the ground
+    normal = np.array([along[1], -along[0]])  # out of the ground
     road = np.array([MIN_POSITION, hill_height(MIN_POSITION)]) * METRES_PER_UNIT
     half_thickness, half_height = float(wall.size[0]), float(wall.size[2])
     centre = (road + along * (config.wall_clearance + half_thickness)

@@ -732,7 +732,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--overwrite", action="store_true", help="replace what --out holds")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--variant", choices=sorted(DEMO_VARIANTS), default="random-velocity",
-                     help="start velocity: random in [-3, 3] (the agent solves it) or zero "
+                     help="start velocity: random in [-3, 3] (solved, with some models) or zero "
                           "(it does not yet)")
     sub.add_argument("--minutes", type=float, default=6.0, help="training time")
     sub.add_argument("--data-episodes", type=_positive, default=100)
