@@ -90,7 +90,7 @@ class MountainCarPhysics(Physics):
         return float(self.data.qvel[self._slide_x_dof]) / METRES_PER_UNIT
 
     def wheels_on_hill(self) -> int:
-        """How many wheels touch the hill now."""
+        """How many wheels touch the hill now (within the wheels' 3 mm contact margin)."""
         touching = set()
         for contact in self.data.contact[: self.data.ncon]:
             pair = {contact.geom1, contact.geom2}
