@@ -140,6 +140,7 @@ def run_dqn(cell: Cell, protocol: Protocol) -> dict:
     import torch
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
+    from stable_baselines3.common.logger import Logger
 
     torch.set_num_threads(1)
     env = _make_env(cell, protocol)
@@ -151,6 +152,8 @@ def run_dqn(cell: Cell, protocol: Protocol) -> dict:
     else:
         policy = "MlpPolicy"
     model = DQN(policy, env, seed=cell.seed, verbose=0, device="cpu", **settings)
+    # SB3's default logger makes an empty SB3-<time> folder in the temp dir per learn() call
+    model.set_logger(Logger(folder=None, output_formats=[]))
     limit = env.spec.max_episode_steps or 1000
     model.learn(total_timesteps=cell.budget * limit + 1, callback=CallbackList(callbacks))
     result = _evaluate(env, lambda o: int(model.predict(o, deterministic=True)[0]),

@@ -47,3 +47,14 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
     assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
                  "--agents", "dqn-cnn", "--out", str(tmp_path / "other")]) == 2
     assert "unknown agents ['dqn-cnn']" in capsys.readouterr().err
+
+
+def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypatch):
+    import tempfile
+
+    from testbed.experiment import PROTOCOLS, Cell, run_dqn
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    result = run_dqn(Cell("mountain-car", "dqn-state", 1, 0), PROTOCOLS[("mountain-car", "smoke")])
+    assert 0 <= result["success_rate"] <= 1
+    assert not list(tmp_path.glob("SB3-*"))
