@@ -62,6 +62,8 @@ class Plan:
 
     ``levels[d]`` describes the P^(d+1) branches of depth d+1, in order (branch b's
     children are b*P .. b*P+P-1): ``risk`` and ``ambiguity`` (branches, K) per step,
+    ``risk_distance`` (branches, K) the part of the risk from the distance of the imagined
+    mean to the preferred mean (the rest comes from the imagined spread against the preferred),
     ``local`` (branches,) their K-step sum, ``G`` (branches,) including the weighted
     children, ``observation_means`` (branches, K, *obs) for pictures and
     ``observation_variance`` (branches, K), the spread of the predicted observations that the
@@ -152,12 +154,16 @@ class Planner:
             preference = Gaussian(self.preference.mean.expand_as(state_stats.mean),
                                   self.preference.std.expand_as(state_stats.std))
             risk = kl_divergence(state_stats, preference)
+            # the part of the KL from the mean's distance to the preference; the rest is spread
+            distance = 0.5 * (((state_stats.mean - preference.mean) / preference.std) ** 2).sum(-1)
             entropy, means, variance = self._ambiguity_in_chunks(steps, branches)
             risk, entropy = _per_branch(risk, branches), _per_branch(entropy, branches)
+            distance = _per_branch(distance, branches)
             ambiguity = entropy / config.rho
             levels.append(
                 {
                     "risk": risk,
+                    "risk_distance": distance,
                     "ambiguity": ambiguity,
                     "local": (risk + ambiguity).sum(1),
                     "observation_means": _per_branch(means, branches),
@@ -247,27 +253,37 @@ def discrete_policies(action_size: int) -> torch.Tensor:
     return torch.eye(action_size)
 
 
+def leaf_totals(plan: Plan, key: str) -> torch.Tensor:
+    """A per-step quantity of the levels (``risk``, ``risk_distance``, ``ambiguity``) summed
+    along every leaf's path from the root: (leaves,), leaves in the last level's order."""
+    depth, count = len(plan.levels), len(plan.G)
+    leaves = torch.arange(plan.levels[-1]["G"].shape[0])
+    return sum(plan.levels[level][key][leaves // count ** (depth - 1 - level)].sum(-1)
+               for level in range(depth))
+
+
 def leaf_summaries(plan: Plan, labels: list[str]) -> list[tuple[str, float, float]]:
     """(policy path such as ``0-1-1``, summed risk, summed ambiguity) of every leaf."""
     depth, count = len(plan.levels), len(labels)
+    risks, ambiguities = leaf_totals(plan, "risk"), leaf_totals(plan, "ambiguity")
     leaves = []
-    for leaf in range(plan.levels[-1]["G"].shape[0]):
-        path, risk, ambiguity = [], 0.0, 0.0
-        for level in range(depth):
-            index = leaf // count ** (depth - 1 - level)
-            path.append(labels[index % count])
-            risk += float(plan.levels[level]["risk"][index].sum())
-            ambiguity += float(plan.levels[level]["ambiguity"][index].sum())
-        leaves.append(("-".join(path), risk, ambiguity))
+    for leaf in range(len(risks)):
+        path = [labels[leaf // count ** (depth - 1 - level) % count] for level in range(depth)]
+        leaves.append(("-".join(path), float(risks[leaf]), float(ambiguities[leaf])))
     return leaves
 
 
 def explain(plan: Plan, labels: list[str]) -> str:
     """The table of every leaf policy's risk, ambiguity and G (figures 6 and 7 in numbers)."""
     width = 6 * len(plan.levels) + 4
-    rows = [f"{'policy':<{width}} {'risk':>10} {'ambiguity':>10} {'G':>10}"]
-    for name, risk, ambiguity in leaf_summaries(plan, labels):
-        rows.append(f"{name:<{width}} {risk:>10.2f} {ambiguity:>10.2f} {risk + ambiguity:>10.2f}")
+    rows = [f"{'policy':<{width}} {'risk':>10} {'(distance)':>10} {'ambiguity':>10} {'G':>10}"]
+    distances = leaf_totals(plan, "risk_distance")
+    for (name, risk, ambiguity), distance in zip(leaf_summaries(plan, labels), distances,
+                                                 strict=True):
+        rows.append(f"{name:<{width}} {risk:>10.2f} {float(distance):>10.2f} {ambiguity:>10.2f} "
+                    f"{risk + ambiguity:>10.2f}")
+    rows.append("(distance): the part of the risk from the imagined mean's distance to the "
+                "preferred state; the rest is the imagined spread's")
     variance = torch.cat([level["observation_variance"].flatten() for level in plan.levels])
     entropy = torch.cat([level["entropy"].flatten() for level in plan.levels])
     rows.append(f"predicted-observation variance, mean over branches and steps: "

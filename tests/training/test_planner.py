@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from training.model import Gaussian
-from training.planner import Planner, PlannerConfig, discrete_policies, loop_root_G
+from training.planner import Planner, PlannerConfig, discrete_policies, explain, loop_root_G
 
 
 class LinearGaussian:
@@ -50,6 +50,26 @@ def test_estimate_matches_the_closed_form_within_monte_carlo_error():
         expected = _closed_form_local_g(direction, 4, 0.5)
         assert float(plan.G[index]) == pytest.approx(expected, rel=0.01)
     assert plan.action_index == 0  # moving towards the preferred state at +2
+
+
+def test_risk_splits_into_the_distance_of_the_mean_and_the_spread():
+    torch.manual_seed(1)
+    config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(20_000, 1)
+    )
+    level = plan.levels[0]
+    steps = torch.arange(1, 5, dtype=torch.float32)
+    for index, direction in enumerate((1.0, -1.0)):
+        expected = 0.5 * (direction * steps - 2.0) ** 2
+        assert torch.allclose(level["risk_distance"][index], expected, atol=0.02)
+    spread = level["risk"] - level["risk_distance"]
+    variance = 0.01 * steps  # the preferred std is 1
+    assert torch.allclose(spread, (0.5 * (variance - 1 - torch.log(variance))).expand_as(spread),
+                          rtol=0.02)
+    table = explain(plan, ["up", "down"])
+    assert "(distance)" in table.splitlines()[0]
+    assert f"{float(level['risk_distance'][1].sum()):.2f}" in table
 
 
 @pytest.mark.parametrize(("policies", "samples"), [(2, 100), (3, 7)])
