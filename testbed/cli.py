@@ -73,6 +73,18 @@ def _positive(text: str) -> int:
     return value
 
 
+def _step_list(text: str) -> tuple[int, ...]:
+    """``0,40,120`` -> (0, 40, 120): the steps of episode 0 that ``--explain-at`` prints."""
+    try:
+        steps = tuple(sorted({int(part) for part in text.split(",")}))
+    except ValueError:
+        steps = ()
+    if not steps or steps[0] < 0:
+        raise argparse.ArgumentTypeError(
+            f"expected step numbers >= 0 separated by commas, such as 0,40,120; got {text!r}")
+    return steps
+
+
 def cmd_list(args) -> None:
     ids = _registered_ids()
     width = max(map(len, ids))
@@ -379,6 +391,7 @@ def cmd_run(args) -> None:
         from viz.recording import camera_view
 
         recorder.log_preference(preference)
+    explain_steps = set(args.explain_at or ((0,) if args.explain else ()))
     bar = _progress_bar(args.episodes, "episodes")
     results = []
     for episode in range(args.episodes):
@@ -395,15 +408,18 @@ def cmd_run(args) -> None:
                 physics = env.unwrapped.physics
                 recorder.log_scene(physics.model, physics.data,
                                    **camera_view(env, observation))
-            if args.explain and episode == 0 and steps == 0:
+            if episode == 0 and steps in explain_steps:
                 bar.clear()
-                print(f"first decision (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}):")
+                name = "first decision" if steps == 0 else f"decision at step {steps}"
+                print(f"{name} (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}), "
+                      f"observation {np.round(np.asarray(observation, float).ravel()[:4], 3)}:")
                 print(planning.explain(agent.last_plan, labels))
                 from viz.plots import policy_bars
 
+                stem = "first-decision" if steps == 0 else f"decision-step{steps}"
                 bars = policy_bars(agent.last_plan, labels,
-                                   pathlib.Path(args.model) / f"first-decision-rho{args.rho:g}.png",
-                                   f"first decision, K={args.K} D={args.D} N={args.N} "
+                                   pathlib.Path(args.model) / f"{stem}-rho{args.rho:g}.png",
+                                   f"{name}, K={args.K} D={args.D} N={args.N} "
                                    f"rho={args.rho:g}")
                 print(f"wrote {bars}")
             observation, reward, terminated, truncated, info = env.step(action)
@@ -691,6 +707,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")
+    sub.add_argument("--explain-at", type=_step_list, metavar="STEPS",
+                     help="the same table at these steps of episode 0, e.g. 0,40,120")
     sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
     sub.add_argument("--max-steps", type=_positive, help="episode limit (default: the id's own)")
     sub.add_argument("--reset-option", action="append", metavar="KEY=VALUE",

@@ -61,7 +61,11 @@ def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monk
                                   ["render", "testbed/MountainCar-v1", "--out", "x.gif",
                                    "--size", "3x3"],
                                   ["render", "testbed/MountainCar-v1", "--out", "x.gif",
-                                   "--policy", "greedy"]])
+                                   "--policy", "greedy"],
+                                  ["run", "testbed/MountainCar-v1", "--model", "r",
+                                   "--explain-at", "5,x"],
+                                  ["run", "testbed/MountainCar-v1", "--model", "r",
+                                   "--explain-at", "-1"]])
 def test_argument_types_are_checked_before_any_work(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -139,6 +143,14 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert planner["ambiguity"] == "expected" and planner["selection"] == "sample"
     # --max-steps caps the agent's episodes, not the demonstration behind the preference
     assert json.loads((run / "preference.json").read_text())["demonstration_steps"] > 3
+    capsys.readouterr()
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "4", "--max-steps", "5", "--explain-at",
+                 "3,1"]) == 0
+    output = capsys.readouterr().out
+    assert "decision at step 1 " in output and "decision at step 3 " in output
+    assert "first decision" not in output and output.count("root G:") == 2
+    assert (run / "decision-step3-rho0.1.png").stat().st_size > 1000
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
     assert "need a pixel model" in capsys.readouterr().err
