@@ -269,6 +269,43 @@ class StateSpaceModel(nn.Module):
         memory = self._memory(state, action)
         return self._with_memory(self.transition_head(self.transition_net(memory[0])), memory)
 
+    def sample_rollout(self, state: torch.Tensor, action: torch.Tensor, steps: int,
+                       noise: torch.Tensor | None = None) -> torch.Tensor:
+        """``steps`` samples of the transition from ``state`` (B, S), one ``action`` (B, A)
+        held throughout: (steps, B, S), as ``steps`` calls of :meth:`transition` then
+        ``sample`` would give. The planner's inner loop: the action's share of the first
+        layer is computed once and the layers run as plain matrix products, so each step
+        costs a few kernels, not a tree of module calls. ``noise`` (steps, B, S) defaults to
+        one standard-normal draw."""
+        if noise is None:
+            noise = torch.randn(steps, *state.shape, dtype=state.dtype, device=state.device)
+        layers = [m for m in self.transition_net if isinstance(m, nn.Linear)]
+        if self.config.recurrent_size or not layers:  # the LSTM keeps its own step
+            samples = []
+            for index in range(steps):
+                prior = self.transition(state, action)
+                state = prior.mean + prior.std * noise[index]
+                samples.append(state)
+            return torch.stack(samples)
+        slope = next(m for m in self.transition_net if isinstance(m, nn.LeakyReLU)).negative_slope
+        first, size = layers[0], state.shape[-1]
+        state_weight = first.weight[:, :size].t()
+        action_bias = F.linear(action, first.weight[:, size:], first.bias)  # (B, hidden)
+        hidden = [(m.weight.t(), m.bias) for m in layers[1:]]
+        head = self.transition_head
+        mean_weight, std_weight = head.linear.weight.t().chunk(2, dim=1)
+        mean_bias, std_bias = head.linear.bias.chunk(2)
+        mean_weight, std_weight = mean_weight.contiguous(), std_weight.contiguous()
+        samples = torch.empty_like(noise)
+        for index in range(steps):
+            features = F.leaky_relu(torch.addmm(action_bias, state, state_weight), slope)
+            for weight, bias in hidden:
+                features = F.leaky_relu(torch.addmm(bias, features, weight), slope)
+            std = F.softplus(torch.addmm(std_bias, features, std_weight)) + head.min_std
+            state = torch.addcmul(torch.addmm(mean_bias, features, mean_weight), std,
+                                  noise[index], out=samples[index])
+        return samples
+
     def posterior(
         self, state: torch.Tensor, action: torch.Tensor, observation: torch.Tensor
     ) -> Gaussian:

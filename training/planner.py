@@ -11,7 +11,8 @@ imagined with the transition model; at each imagined step
 The recursion goes D levels deep: a branch's G is its own K-step sum plus its children's
 G weighted by softmax(-gamma G). All branches of one depth advance together, one batched
 transition call per imagined step, so a decision costs K x D transition calls whatever
-the numbers of policies and samples.
+the numbers of policies and samples (a model's fused ``sample_rollout`` runs those K steps
+as plain matrix products).
 """
 
 from __future__ import annotations
@@ -83,6 +84,19 @@ def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
     return Gaussian(mean, variance.sqrt())
 
 
+def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int) -> torch.Tensor:
+    """(steps, B, S) transition samples, each action held: only this part is sequential.
+    Uses the model's fused ``sample_rollout`` when it has one."""
+    fused = getattr(model, "sample_rollout", None)
+    if fused is not None:
+        return fused(states, actions, steps)
+    trajectory = []
+    for _ in range(steps):
+        states = model.transition(states, actions).sample()
+        trajectory.append(states)
+    return torch.stack(trajectory)
+
+
 def _per_branch(values: torch.Tensor, branches: int) -> torch.Tensor:
     """(K * branches, ...) in step-major order -> (branches, K, ...)."""
     return values.reshape(-1, branches, *values.shape[1:]).transpose(0, 1)
@@ -143,13 +157,10 @@ class Planner:
             branches = len(states)
             flat_actions = actions.repeat_interleave(config.samples, 0)
             flat = states.reshape(branches * config.samples, -1)
-            trajectory = []
-            for _ in range(config.horizon):  # only the transition is sequential
-                flat = model.transition(flat, flat_actions).sample()
-                trajectory.append(flat)
-            states = flat.reshape(branches, config.samples, -1)
+            trajectory = _rollout(model, flat, flat_actions, config.horizon)  # (K, B * N, S)
+            states = trajectory[-1].reshape(branches, config.samples, -1)
             # risk and ambiguity of all K steps at once: (K * branches, N, ...) -> (branches, K)
-            steps = torch.stack(trajectory).reshape(config.horizon * branches, config.samples, -1)
+            steps = trajectory.reshape(config.horizon * branches, config.samples, -1)
             state_stats = _sample_statistics(steps, config.state_variance_floor)
             preference = Gaussian(self.preference.mean.expand_as(state_stats.mean),
                                   self.preference.std.expand_as(state_stats.std))

@@ -149,6 +149,47 @@ def test_batched_tree_agrees_with_the_branch_by_branch_reference():
     torch.testing.assert_close(batched, reference, rtol=0.01, atol=0.05)
 
 
+@pytest.mark.parametrize("config", [{}, {"hidden_layers": 3, "hidden_size": 32},
+                                    {"recurrent_size": 8}])
+def test_the_fused_rollout_is_the_transition_sampled_step_by_step(config):
+    import gymnasium as gym
+    import numpy as np
+
+    from training.model import ModelConfig, StateSpaceModel
+
+    torch.manual_seed(0)
+    model = StateSpaceModel(gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+                            gym.spaces.Discrete(2), ModelConfig(**config))
+    state, action = torch.randn(50, model.state_dim), torch.eye(2)[torch.randint(2, (50,))]
+    noise = torch.randn(7, 50, model.state_dim)
+    with torch.no_grad():
+        fused = model.sample_rollout(state, action, 7, noise)
+        expected = []
+        for step in range(7):
+            prior = model.transition(state, action)
+            state = prior.mean + prior.std * noise[step]
+            expected.append(state)
+    torch.testing.assert_close(fused, torch.stack(expected))
+
+
+def test_batched_tree_on_a_network_model_agrees_with_the_reference():
+    import gymnasium as gym
+    import numpy as np
+
+    from training.model import ModelConfig, StateSpaceModel
+
+    torch.manual_seed(3)
+    model = StateSpaceModel(gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+                            gym.spaces.Discrete(2), ModelConfig()).eval()
+    preference = Gaussian(torch.full((4,), 0.5), torch.ones(4))
+    config = PlannerConfig(horizon=3, depth=2, samples=20_000, rho=0.5)
+    planner = Planner(model, discrete_policies(2), preference, config)
+    belief = 0.1 * torch.randn(20_000, 4)
+    batched = planner.plan(belief).G  # through the fused rollout
+    reference = loop_root_G(planner, belief)  # model.transition step by step
+    torch.testing.assert_close(batched, reference, rtol=0.01, atol=0.05)
+
+
 def test_levels_report_the_spread_that_the_ambiguity_is_the_entropy_of():
     torch.manual_seed(2)
     config = PlannerConfig(horizon=4, depth=2, samples=500, rho=0.25)
