@@ -193,6 +193,20 @@ def _decision_ms(plan, repeats: int, decisions: int) -> list[float]:
     return samples
 
 
+class _StepByStep:
+    """A model seen without its fused ``sample_rollout``: the planner then samples
+    ``transition`` once per imagined step."""
+
+    def __init__(self, model):
+        self.model, self.state_dim, self.is_image = model, model.state_dim, model.is_image
+
+    def transition(self, state, action):
+        return self.model.transition(state, action)
+
+    def likelihood(self, state):
+        return self.model.likelihood(state)
+
+
 def planner_rows(repeats: int, cpu: str) -> list[dict]:
     """One decision of eq. 10: the paper's mountain-car settings (K=30, D=3, N=100, two
     policies), batched and branch by branch, and a racing decision (K=10, D=2, N=2, three
@@ -217,10 +231,20 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             planner = Planner(model, discrete_policies(2), preference,
                               PlannerConfig(horizon=30, depth=3, samples=100))
             belief = torch.randn(100, 4)
-            batched = _decision_ms(lambda: planner.plan(belief), repeats, 10)
+            stepwise = Planner(_StepByStep(model), discrete_policies(2), preference,
+                               planner.config)
+            batched, unfused = [], []
+            for _ in range(repeats):  # interleaved, so that both see the same machine
+                batched += _decision_ms(lambda: planner.plan(belief), 1, 10)
+                unfused += _decision_ms(lambda: stepwise.plan(belief), 1, 10)
             looped = _decision_ms(lambda: loop_root_G(planner, belief), repeats, 3)
             name = "decision, mountain car K=30 D=3 N=100 P=2"
             rows.append(_row(f"{name}, batched", "ms", batched, renderer="n/a", cpu=cpu))
+            rows.append(_row(f"{name}, unfused rollout", "ms", unfused,
+                             renderer="n/a", cpu=cpu))
+            rows.append(_row(f"{name}, unfused/fused", "x",
+                             [statistics.median(unfused) / statistics.median(batched)],
+                             renderer="n/a", cpu=cpu))
             rows.append(_row(f"{name}, branch by branch", "ms", looped, renderer="n/a", cpu=cpu))
             rows.append(_row(f"{name}, loop/batched", "x",
                              [statistics.median(looped) / statistics.median(batched)],

@@ -207,6 +207,9 @@ def test_bench_rows_for_racing_and_the_planner(capsys):
     looped = rows["decision, mountain car K=30 D=3 N=100 P=2, branch by branch"]["median"]
     assert rows["decision, mountain car K=30 D=3 N=100 P=2, loop/batched"]["median"] == \
         pytest.approx(looped / batched)
+    unfused = rows["decision, mountain car K=30 D=3 N=100 P=2, unfused rollout"]
+    assert rows["decision, mountain car K=30 D=3 N=100 P=2, unfused/fused"][
+        "median"] == pytest.approx(unfused["median"] / batched)
     assert rows["decision, racing K=10 D=2 N=2 P=3, 240 decodes"]["median"] > 0
 
 
