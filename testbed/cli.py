@@ -358,12 +358,19 @@ def cmd_run(args) -> None:
     except CheckpointError as error:
         raise CommandError(str(error)) from error
     state_size = model.state_dim
+    metric = None
     if args.preference:
         try:
             preference = agents.load_preference(args.preference, state_size)
+            metric = agents.load_risk_metric(args.preference, state_size)
         except ValueError as error:
             raise CommandError(str(error)) from error
+        if args.risk_metric == "whitened" and metric is None:
+            raise CommandError(f"{args.preference} holds no risk metric; build one with "
+                               "--from-expert --risk-metric whitened")
     else:
+        if args.risk_metric == "whitened":
+            metric = _whitening_for(model, args.model)
         # the demonstration runs to the id's own limit, whatever --max-steps says of the agent
         demonstration_kwargs = {k: v for k, v in env_kwargs.items()
                                 if k not in ("max_episode_steps", "render_mode", "render_size")}
@@ -376,11 +383,11 @@ def cmd_run(args) -> None:
         preference = agents.preference_from_demonstration(
             model, observations, actions, kind=args.preference_kind)
         path = pathlib.Path(args.model) / "preference.json"
-        agents.save_preference(path, preference, env_id=env_id, kind=args.preference_kind,
-                               demonstration_steps=len(actions))
+        agents.save_preference(path, preference, metric, env_id=env_id,
+                               kind=args.preference_kind, demonstration_steps=len(actions))
         print(f"preference from a {len(actions)}-step demonstration: {path}")
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
-                                        seed=args.seed)
+                                        seed=args.seed, metric=metric)
     labels = getattr(env.unwrapped, "action_labels", None)
     if labels is None or len(labels) != len(agent.env_actions):
         labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
@@ -454,7 +461,9 @@ def cmd_run(args) -> None:
                "success_rate": float(np.mean([r["success"] for r in results])),
                "mean_return": float(np.mean([r["return"] for r in results])),
                "mean_steps": float(np.mean([r["steps"] for r in results])),
-               "planner": dataclasses_asdict(config), "seed": args.seed, "results": results}
+               "planner": dataclasses_asdict(config),
+               "risk_metric": "latent" if metric is None else "whitened",
+               "seed": args.seed, "results": results}
     out = pathlib.Path(args.summary or pathlib.Path(args.model) / "run-summary.json")
     out.write_text(json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
@@ -462,6 +471,19 @@ def cmd_run(args) -> None:
     if args.video:
         print(f"wrote {pathlib.Path(args.video).resolve()} (episode 0)")
     return summary
+
+
+def _whitening_for(model, run):
+    """The whitening of the run's own training data (``RUN/config.json`` names it)."""
+    from training import agent as agents
+
+    data = json.loads((pathlib.Path(run) / "config.json").read_text()).get("data")
+    if not data or not pathlib.Path(data).is_dir():
+        raise CommandError(f"--risk-metric whitened reads the run's training data, and "
+                           f"{data!r} (from {run}/config.json) is not a dataset folder")
+    metric = agents.whitening_from_dataset(model, data)
+    print(f"risk measured in the latent whitened over {data}")
+    return metric
 
 
 def _recorder(args, model, labels):
@@ -690,6 +712,9 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--preference", help="a preference JSON file")
     source.add_argument("--from-expert", action="store_true",
                         help="build the preference from a demonstration (the default)")
+    sub.add_argument("--risk-metric", choices=("latent", "whitened"), default="latent",
+                     help="measure the risk in the raw latent (the paper's) or in the latent "
+                          "whitened over the run's training data (stored with the preference)")
     sub.add_argument("--preference-kind", choices=("end", "first", "spread"), default="end",
                      help="posterior at the demonstration's end (mountain car), first frame "
                           "(racing), or its spread (warehouse)")

@@ -151,6 +151,23 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert "decision at step 1 " in output and "decision at step 3 " in output
     assert "first decision" not in output and output.count("root G:") == 2
     assert (run / "decision-step3-rho0.1.png").stat().st_size > 1000
+    plain = tmp_path / "plain-preference.json"
+    plain.write_text((run / "preference.json").read_text())
+    assert "risk_metric" not in json.loads(plain.read_text())
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "4", "--max-steps", "3",
+                 "--risk-metric", "whitened"]) == 0
+    assert "whitened over" in capsys.readouterr().out
+    stored = json.loads((run / "preference.json").read_text())["risk_metric"]
+    assert len(stored["mean"]) == 4 and len(stored["matrix"]) == 4
+    assert json.loads((run / "run-summary.json").read_text())["risk_metric"] == "whitened"
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
+                 str(run / "preference.json"), "--episodes", "1", "--K", "2", "--D", "1",
+                 "--N", "4", "--max-steps", "2"]) == 0
+    assert json.loads((run / "run-summary.json").read_text())["risk_metric"] == "whitened"
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
+                 str(plain), "--risk-metric", "whitened"]) == 2
+    assert "holds no risk metric" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
     assert "need a pixel model" in capsys.readouterr().err

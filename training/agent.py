@@ -17,7 +17,7 @@ import torch
 
 from training.data import action_vectors
 from training.model import Gaussian, StateSpaceModel
-from training.planner import Plan, Planner, PlannerConfig, discrete_policies
+from training.planner import Plan, Planner, PlannerConfig, RiskMetric, discrete_policies
 
 
 def policies_for(action_space: gym.Space) -> tuple[torch.Tensor, list]:
@@ -57,11 +57,26 @@ def preference_from_demonstration(model, observations, actions, kind: str = "end
     raise ValueError(f"preference kind must be end, first or spread, got {kind!r}")
 
 
-def save_preference(path, preference: Gaussian, **provenance) -> None:
+@torch.no_grad()
+def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
+    """:meth:`RiskMetric.whitening` of the posterior means over every episode of a dataset
+    (the model's training data)."""
+    import minari
+
+    states = [posterior_states(model, episode.observations, episode.actions)
+              for episode in minari.MinariDataset(str(directory)).iterate_episodes()]
+    return RiskMetric.whitening(torch.cat(states))
+
+
+def save_preference(path, preference: Gaussian, metric: RiskMetric | None = None,
+                    **provenance) -> None:
+    """Atomically; ``metric``, if given, is stored with it (the std is read in its
+    coordinates)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
+    extra = {} if metric is None else {"risk_metric": metric.to_json()}
     text = json.dumps({"mean": preference.mean.tolist(), "std": preference.std.tolist(),
-                       **provenance}, indent=1)
+                       **extra, **provenance}, indent=1)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(handle, "w") as file:
         file.write(text)
@@ -80,17 +95,29 @@ def load_preference(path, state_size: int) -> Gaussian:
     return Gaussian(mean, std)
 
 
+def load_risk_metric(path, state_size: int) -> RiskMetric | None:
+    """The risk metric stored with a preference file, or None (the raw latent)."""
+    data = json.loads(pathlib.Path(path).read_text())
+    if "risk_metric" not in data:
+        return None
+    try:
+        return RiskMetric.from_json(data["risk_metric"], state_size)
+    except (KeyError, TypeError, ValueError) as error:
+        raise ValueError(f"{path} holds a bad risk metric: {error}") from error
+
+
 class ActiveInferenceAgent:
     """Keeps a belief of N samples; each step updates it with the posterior and replans."""
 
     def __init__(self, model: StateSpaceModel, preference: Gaussian, action_space: gym.Space,
-                 config: PlannerConfig | None = None, seed: int = 0):
+                 config: PlannerConfig | None = None, seed: int = 0,
+                 metric: RiskMetric | None = None):
         self.model = model.eval()
         self.config = config or PlannerConfig()
         self.policy_vectors, self.env_actions = policies_for(action_space)
         self.generator = torch.Generator().manual_seed(seed)
         self.planner = Planner(model, self.policy_vectors, preference, self.config,
-                               generator=self.generator)
+                               generator=self.generator, metric=metric)
         self.seed = seed
         self.reset()
 

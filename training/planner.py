@@ -58,6 +58,46 @@ class PlannerConfig:
 
 
 @dataclasses.dataclass
+class RiskMetric:
+    """The coordinates the risk is measured in: ``z = (s - mean) @ matrix.T``; the preferred
+    state is mapped the same way and its std is read in these coordinates.
+
+    Without one the risk is measured in the raw latent, as the paper does. The latent's scale
+    is whatever training made it: on mountain car it stretches position about eight times more
+    than velocity, so stalling looks close to the flag. :meth:`whitening` measures distances
+    in units of the training data's own spread instead."""
+
+    mean: torch.Tensor  # (S,)
+    matrix: torch.Tensor  # (S, S)
+
+    def __call__(self, states: torch.Tensor) -> torch.Tensor:
+        return (states - self.mean) @ self.matrix.T
+
+    @classmethod
+    def whitening(cls, states: torch.Tensor, floor: float = 1e-6) -> RiskMetric:
+        """Zero mean, identity covariance for ``states`` (T, S), e.g. posterior means over the
+        training data (a floor keeps a flat direction finite)."""
+        if states.ndim != 2 or len(states) <= states.shape[1]:
+            raise ValueError(f"whitening needs (T, S) states with T > S, got {tuple(states.shape)}")
+        states = states.double()
+        values, vectors = torch.linalg.eigh(torch.cov(states.T))
+        matrix = vectors @ torch.diag(values.clamp_min(floor).rsqrt()) @ vectors.T
+        return cls(states.mean(0).float(), matrix.float())
+
+    def to_json(self) -> dict:
+        return {"mean": self.mean.tolist(), "matrix": self.matrix.tolist()}
+
+    @classmethod
+    def from_json(cls, data: dict, state_size: int) -> RiskMetric:
+        mean, matrix = torch.tensor(data["mean"]), torch.tensor(data["matrix"])
+        if mean.shape != (state_size,) or matrix.shape != (state_size, state_size):
+            raise ValueError(f"a risk metric for {state_size} states needs a mean of "
+                             f"{state_size} and a {state_size}x{state_size} matrix, got "
+                             f"{tuple(mean.shape)} and {tuple(matrix.shape)}")
+        return cls(mean, matrix)
+
+
+@dataclasses.dataclass
 class Plan:
     """Everything one decision computed, for acting, logs, plots and tests.
 
@@ -116,6 +156,7 @@ class Planner:
         preference: Gaussian,
         config: PlannerConfig | None = None,
         generator: torch.Generator | None = None,
+        metric: RiskMetric | None = None,
     ):
         self.config = config = config or PlannerConfig()
         config.validate()
@@ -133,10 +174,23 @@ class Planner:
                 f"the preference must have {state_size} state dimensions, got mean "
                 f"{tuple(preference.mean.shape)} and std {tuple(preference.std.shape)}"
             )
+        if metric is not None and (metric.mean.shape != (state_size,)
+                                   or metric.matrix.shape != (state_size, state_size)):
+            raise ValueError(f"the risk metric must be for {state_size} state dimensions, got "
+                             f"a mean of {tuple(metric.mean.shape)} and a matrix of "
+                             f"{tuple(metric.matrix.shape)}")
         self.model = model
         self.policies = policies.float()
         self.preference = preference
         self.generator = generator
+        self.metric = metric
+        #: the preference where the risk is measured (the metric's coordinates, if any)
+        self.risk_preference = preference if metric is None else Gaussian(
+            metric(preference.mean[None])[0], preference.std)
+
+    def risk_states(self, states: torch.Tensor) -> torch.Tensor:
+        """States in the coordinates the risk is measured in."""
+        return states if self.metric is None else self.metric(states)
 
     @torch.no_grad()
     def plan(self, belief: torch.Tensor) -> Plan:
@@ -161,9 +215,9 @@ class Planner:
             states = trajectory[-1].reshape(branches, config.samples, -1)
             # risk and ambiguity of all K steps at once: (K * branches, N, ...) -> (branches, K)
             steps = trajectory.reshape(config.horizon * branches, config.samples, -1)
-            state_stats = _sample_statistics(steps, config.state_variance_floor)
-            preference = Gaussian(self.preference.mean.expand_as(state_stats.mean),
-                                  self.preference.std.expand_as(state_stats.std))
+            state_stats = _sample_statistics(self.risk_states(steps), config.state_variance_floor)
+            preference = Gaussian(self.risk_preference.mean.expand_as(state_stats.mean),
+                                  self.risk_preference.std.expand_as(state_stats.std))
             risk = kl_divergence(state_stats, preference)
             # the part of the KL from the mean's distance to the preference; the rest is spread
             distance = 0.5 * (((state_stats.mean - preference.mean) / preference.std) ** 2).sum(-1)
@@ -236,7 +290,7 @@ class Planner:
 def loop_root_G(planner: Planner, belief: torch.Tensor) -> torch.Tensor:
     """Eq. 10 the obvious way, recursing branch by branch: the reference that tests and
     ``testbed bench --planner`` compare the batched :meth:`Planner.plan` against."""
-    config, model, preference = planner.config, planner.model, planner.preference
+    config, model, preference = planner.config, planner.model, planner.risk_preference
 
     def branch_values(states: torch.Tensor, depth: int) -> torch.Tensor:
         values = []
@@ -245,7 +299,8 @@ def loop_root_G(planner: Planner, belief: torch.Tensor) -> torch.Tensor:
             actions = policy.expand(len(states), -1)
             for _ in range(config.horizon):
                 flat = model.transition(flat, actions).sample()
-                stats = _sample_statistics(flat[None], config.state_variance_floor)
+                stats = _sample_statistics(planner.risk_states(flat)[None],
+                                           config.state_variance_floor)
                 local = local + kl_divergence(stats, Gaussian(preference.mean[None],
                                                               preference.std[None]))[0]
                 ambiguity, _, _ = planner._ambiguity(flat, 1)

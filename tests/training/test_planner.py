@@ -7,7 +7,14 @@ import pytest
 import torch
 
 from training.model import Gaussian
-from training.planner import Planner, PlannerConfig, discrete_policies, explain, loop_root_G
+from training.planner import (
+    Planner,
+    PlannerConfig,
+    RiskMetric,
+    discrete_policies,
+    explain,
+    loop_root_G,
+)
 
 
 class LinearGaussian:
@@ -70,6 +77,48 @@ def test_risk_splits_into_the_distance_of_the_mean_and_the_spread():
     table = explain(plan, ["up", "down"])
     assert "(distance)" in table.splitlines()[0]
     assert f"{float(level['risk_distance'][1].sum()):.2f}" in table
+
+
+def test_a_risk_metric_measures_the_risk_in_its_own_coordinates():
+    torch.manual_seed(4)
+    config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
+    doubled = RiskMetric(torch.tensor([0.5]), torch.tensor([[2.0]]))  # z = 2 (s - 0.5)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config,
+                   metric=doubled).plan(torch.zeros(20_000, 1))
+    steps = torch.arange(1, 5, dtype=torch.float32)
+    for index, direction in enumerate((1.0, -1.0)):
+        mean, variance = 2 * (direction * steps - 0.5), 4 * 0.01 * steps
+        target = 2 * (2.0 - 0.5)  # the preferred state mapped the same way; its std stays 1
+        expected = 0.5 * (variance + (mean - target) ** 2 - 1 - torch.log(variance))
+        torch.testing.assert_close(plan.levels[0]["risk"][index], expected, rtol=0.02, atol=0.02)
+    identity = RiskMetric(torch.zeros(1), torch.eye(1))
+    torch.manual_seed(5)
+    with_identity = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config,
+                            metric=identity).plan(torch.zeros(20_000, 1)).G
+    torch.manual_seed(5)
+    without = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(20_000, 1)).G
+    torch.testing.assert_close(with_identity, without)
+    reference = loop_root_G(Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config,
+                                    metric=doubled), torch.zeros(20_000, 1))
+    torch.testing.assert_close(plan.G, reference, rtol=0.01, atol=0.05)
+
+
+def test_whitening_gives_the_states_zero_mean_and_identity_covariance():
+    torch.manual_seed(6)
+    mixing = torch.tensor([[3.0, 0.0, 0.0], [1.0, 0.2, 0.0], [0.5, -1.0, 0.05]])
+    states = torch.randn(5000, 3) @ mixing.T + torch.tensor([1.0, -2.0, 0.5])
+    metric = RiskMetric.whitening(states)
+    whitened = metric(states)
+    torch.testing.assert_close(whitened.mean(0), torch.zeros(3), atol=1e-4, rtol=0)
+    torch.testing.assert_close(torch.cov(whitened.T), torch.eye(3), atol=1e-3, rtol=0)
+    assert RiskMetric.from_json(metric.to_json(), 3).matrix.shape == (3, 3)
+    with pytest.raises(ValueError, match="a risk metric for 4 states"):
+        RiskMetric.from_json(metric.to_json(), 4)
+    with pytest.raises(ValueError, match="the risk metric must be for 1 state dimensions"):
+        Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, metric=metric)
+    with pytest.raises(ValueError, match="T > S"):
+        RiskMetric.whitening(states[:3])
 
 
 @pytest.mark.parametrize(("policies", "samples"), [(2, 100), (3, 7)])
