@@ -60,12 +60,20 @@ def preference_from_demonstration(model, observations, actions, kind: str = "end
 @torch.no_grad()
 def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
     """:meth:`RiskMetric.whitening` of the posterior means over every episode of a dataset
-    (the model's training data)."""
+    (the model's training data).
+
+    Directions in which the states vary less than the transition's own noise are floored at
+    that noise (its mean variance there): whitening them fully would blow the imagined noise
+    up until it, not the distance to the preference, decides the risk."""
     import minari
 
-    states = [posterior_states(model, episode.observations, episode.actions)
-              for episode in minari.MinariDataset(str(directory)).iterate_episodes()]
-    return RiskMetric.whitening(torch.cat(states))
+    states, noise = [], []
+    for episode in minari.MinariDataset(str(directory)).iterate_episodes():
+        means = posterior_states(model, episode.observations, episode.actions)
+        actions = torch.as_tensor(action_vectors(np.asarray(episode.actions), model.action_space))
+        states.append(means)
+        noise.append(model.transition(means[:-1], actions).std.square())
+    return RiskMetric.whitening(torch.cat(states), floor=float(torch.cat(noise).mean()))
 
 
 def save_preference(path, preference: Gaussian, metric: RiskMetric | None = None,
