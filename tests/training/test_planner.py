@@ -119,6 +119,10 @@ def test_whitening_gives_the_states_zero_mean_and_identity_covariance():
         Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, metric=metric)
     with pytest.raises(ValueError, match="T > S"):
         RiskMetric.whitening(states[:3])
+    # a direction flatter than the floor is scaled by 1/sqrt(floor), not blown up
+    flat = torch.cat([states[:, :2], torch.full((5000, 1), 0.3)], 1)
+    scales = torch.linalg.svdvals(RiskMetric.whitening(flat, floor=0.01).matrix)
+    assert float(scales.max()) == pytest.approx(10.0, rel=1e-3)
 
 
 @pytest.mark.parametrize(("policies", "samples"), [(2, 100), (3, 7)])
