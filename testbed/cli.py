@@ -418,8 +418,9 @@ def cmd_run(args) -> None:
             if episode == 0 and steps in explain_steps:
                 bar.clear()
                 name = "first decision" if steps == 0 else f"decision at step {steps}"
-                print(f"{name} (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}), "
-                      f"observation {np.round(np.asarray(observation, float).ravel()[:4], 3)}:")
+                seen = ("" if np.ndim(observation) > 1 else
+                        f", observation {np.round(np.asarray(observation, float), 3)}")
+                print(f"{name} (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}){seen}:")
                 print(planning.explain(agent.last_plan, labels))
                 from viz.plots import policy_bars
 
