@@ -3,7 +3,8 @@
 From a belief of N state samples, every base policy (one action repeated K steps) is
 imagined with the transition model; at each imagined step
 
-- risk is KL(Normal(sample mean, sample variance) || preferred-state Gaussian),
+- risk is KL(Normal(sample mean, sample variance) || preferred-state Gaussian), in the raw
+  latent as the paper has it or, optionally, in a :class:`RiskMetric`'s coordinates,
 - ambiguity is (1/rho) times the entropy of Normal(mean, variance) of the sampled
   observations (or, as an option, the likelihood's expected entropy; for images the
   spread of the decoded means with a variance floor of 1e-4).
