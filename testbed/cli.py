@@ -273,6 +273,9 @@ def cmd_train(args) -> None:
         if getattr(args, name) is not None:
             setattr(train_config, name, getattr(args, name))
     train_config.snapshot_every = args.snapshot_every
+    if args.absorbing < 0:
+        raise CommandError(f"--absorbing is a number of steps >= 0, got {args.absorbing}")
+    train_config.absorbing = args.absorbing
     if args.recurrent_size is not None:
         model_config.recurrent_size = args.recurrent_size
     recorder = None
@@ -691,6 +694,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="record losses and periodic reconstructions for Rerun")
     sub.add_argument("--recurrent-size", type=_positive, metavar="H",
                      help="an LSTM transition of H units (the paper's warehouse model)")
+    sub.add_argument("--absorbing", type=int, default=0, metavar="STEPS",
+                     help="hold each episode that reached its goal at its last observation "
+                          "for STEPS more steps, so the model learns the goal is absorbing "
+                          "(beyond the paper; 0, the default, trains on the data as recorded)")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
     sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                      help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")

@@ -109,6 +109,14 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 2
     assert "--resume" in capsys.readouterr().err
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "held"), "--preset", "debug", "--absorbing", "-2"]) == 2
+    assert "--absorbing is a number of steps >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "held").exists()
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "held"), "--preset", "debug", "--absorbing", "5"]) == 0
+    config = json.loads((tmp_path / "held" / "config.json").read_text())
+    assert config["train"]["absorbing"] == 5
 
 
 def test_bench_gives_the_process_its_cores_back():

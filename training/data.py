@@ -5,6 +5,13 @@ episode, into memory-mapped arrays in a cache folder keyed by the dataset's
 fingerprint; after that a 15-step sample reads 15 frames. The action before the
 first observation of an episode is a zero vector, as in the paper (figure 3).
 Discrete actions become one-hot vectors.
+
+Optionally, an episode that terminated (reached its goal, not its time limit) continues
+for ``absorbing`` more steps in which its last observation repeats under random actions:
+the terminal state is absorbing, as an MDP has it. Without this the model never sees what
+follows the goal, and imagined trajectories that reach it roll on through states it has
+never seen, so a planner summing the risk over its horizon cannot tell arriving from
+passing through.
 """
 
 from __future__ import annotations
@@ -44,6 +51,9 @@ def action_vectors(actions: np.ndarray, space: gym.Space) -> np.ndarray:
     return np.asarray(actions, dtype=np.float32).reshape(len(actions), -1)
 
 
+CACHE_VERSION = "v2"  # v2 records which episodes terminated
+
+
 def default_cache_root() -> pathlib.Path:
     base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
     return pathlib.Path(base) / "aif-testbed" / "sequences"
@@ -60,6 +70,7 @@ def _build_cache(directory: pathlib.Path, target: pathlib.Path) -> None:
         for m in dataset.storage.get_episode_metadata(range(dataset.total_episodes))
     ]
     frames = int(sum(lengths))
+    terminated = []
     target.parent.mkdir(parents=True, exist_ok=True)
     staging = pathlib.Path(tempfile.mkdtemp(prefix=".build-", dir=target.parent))
     try:
@@ -84,10 +95,12 @@ def _build_cache(directory: pathlib.Path, target: pathlib.Path) -> None:
                 episode.actions, action_space
             )
             offset += count
+            terminated.append(bool(len(episode.terminations) and episode.terminations[-1]))
         observations.flush()
         previous_actions.flush()
         del observations, previous_actions
         np.save(staging / "episode_lengths.npy", np.asarray(lengths, dtype=np.int64))
+        np.save(staging / "terminated.npy", np.asarray(terminated, dtype=bool))
         (staging / "spaces.json").write_text(
             json.dumps(
                 {
@@ -111,43 +124,57 @@ class SequenceDataset(torch.utils.data.Dataset):
     Item ``i`` is a dict of ``observations`` (L, *obs_shape) in the stored dtype,
     ``actions`` (L, A) float32 where ``actions[k]`` is the action taken *before*
     ``observations[k]`` (zero at an episode start), and ``mask`` (L,) bool. An episode
-    shorter than L gives one window, padded at the end and masked.
+    shorter than L gives one window, padded at the end and masked. With ``absorbing`` > 0
+    a terminated episode is ``absorbing`` steps longer (see the module's docstring); those
+    steps' random actions are drawn from a generator seeded by the item's index.
     """
 
-    def __init__(self, directory, length: int, *, cache_root=None, episodes=None):
+    def __init__(self, directory, length: int, *, cache_root=None, episodes=None,
+                 absorbing: int = 0):
         import minari
 
         if not isinstance(length, int) or length < 1:
             raise ValueError(f"sequence length must be a positive integer, got {length!r}")
+        if not isinstance(absorbing, int) or absorbing < 0:
+            raise ValueError(f"absorbing must be a number of steps >= 0, got {absorbing!r}")
+        self.absorbing = absorbing
         self.directory = pathlib.Path(directory)
         self.length = length
         self.fingerprint = dataset_fingerprint(self.directory)
         dataset = minari.MinariDataset(self.directory)
         self.observation_space = dataset.observation_space
         self.action_space = dataset.action_space
-        cache = pathlib.Path(cache_root or default_cache_root()) / self.fingerprint
+        cache = (pathlib.Path(cache_root or default_cache_root())
+                 / f"{self.fingerprint}-{CACHE_VERSION}")
         if not (cache / "episode_lengths.npy").is_file():
             _build_cache(self.directory, cache)
         self.cache = cache
         self.episode_lengths = np.load(cache / "episode_lengths.npy")
         self.episode_offsets = np.concatenate([[0], np.cumsum(self.episode_lengths)[:-1]])
+        self.terminated = np.load(cache / "terminated.npy")
         chosen = np.arange(len(self.episode_lengths)) if episodes is None else np.asarray(episodes)
         if len(chosen) and (chosen.min() < 0 or chosen.max() >= len(self.episode_lengths)):
             raise ValueError(f"episode indices must be in [0, {len(self.episode_lengths) - 1}]")
         self.episodes = chosen
-        starts, sizes = [], []
+        starts, sizes, ends = [], [], []
         for episode in chosen:
-            offset, count = self.episode_offsets[episode], self.episode_lengths[episode]
+            offset, recorded = self.episode_offsets[episode], self.episode_lengths[episode]
+            count = recorded + self._extra(episode)  # windows may run into absorbing steps
             if count >= length:
                 starts.append(offset + np.arange(count - length + 1))
                 sizes.append(np.full(count - length + 1, length))
             else:
                 starts.append(np.array([offset]))
                 sizes.append(np.array([count]))
+            ends.append(np.full(len(starts[-1]), offset + recorded))
         self._starts = np.concatenate(starts) if starts else np.zeros(0, np.int64)
         self._sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+        self._ends = np.concatenate(ends) if ends else np.zeros(0, np.int64)  # episode's end
         self._observations = None
         self._actions = None
+
+    def _extra(self, episode) -> int:
+        return self.absorbing if self.terminated[episode] else 0
 
     def _arrays(self):
         if self._observations is None:  # opened lazily, so DataLoader workers each map their own
@@ -155,16 +182,29 @@ class SequenceDataset(torch.utils.data.Dataset):
             self._actions = np.load(self.cache / "previous_actions.npy", mmap_mode="r")
         return self._observations, self._actions
 
+    def _random_actions(self, count: int, index: int) -> np.ndarray:
+        rng = np.random.default_rng(index)
+        space = self.action_space
+        if isinstance(space, gym.spaces.Discrete):
+            return action_vectors(rng.integers(space.start, space.start + space.n, count), space)
+        return rng.uniform(space.low, space.high, (count, *space.shape)).astype(
+            np.float32).reshape(count, -1)
+
     def __len__(self) -> int:
         return len(self._starts)
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         observations, actions = self._arrays()
-        start, size = int(self._starts[index]), int(self._sizes[index])
+        start, size, end = (int(self._starts[index]), int(self._sizes[index]),
+                            int(self._ends[index]))
         window_obs = np.zeros((self.length, *observations.shape[1:]), dtype=observations.dtype)
         window_act = np.zeros((self.length, actions.shape[1]), dtype=np.float32)
-        window_obs[:size] = observations[start : start + size]
-        window_act[:size] = actions[start : start + size]
+        recorded = min(size, end - start)
+        window_obs[:recorded] = observations[start : start + recorded]
+        window_act[:recorded] = actions[start : start + recorded]
+        if recorded < size:  # absorbing steps: the last observation, whatever is done
+            window_obs[recorded:size] = observations[end - 1]
+            window_act[recorded:size] = self._random_actions(size - recorded, index)
         mask = np.zeros(self.length, dtype=bool)
         mask[:size] = True
         return {

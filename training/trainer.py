@@ -53,6 +53,7 @@ class TrainConfig:
     snapshot_every: int = 0  # also keep snapshots/step-N.pt every N steps (0: off), for curves
     free_nats: float = 0.0
     kl_weight: float = 1.0
+    absorbing: int = 0  # steps a terminated episode is held at its end (0: the paper's data)
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
@@ -216,7 +217,8 @@ def train(
 
     ``logger(step, metrics, model)`` is called at every logged step (``log_every``)."""
     run_dir = pathlib.Path(run_dir)
-    dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root)
+    dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root,
+                              absorbing=train_config.absorbing)
     if len(dataset) == 0:
         raise ValueError(f"{data_dir} holds no sequences of length {train_config.sequence_length}")
     device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))

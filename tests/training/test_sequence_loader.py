@@ -16,7 +16,8 @@ LENGTHS = (7, 3, 10)  # steps per episode; the second is shorter than the window
 
 @pytest.fixture(scope="module")
 def synthetic(tmp_path_factory):
-    """o_t = 100 * episode + t, a_t = t % 3 (Discrete(3))."""
+    """o_t = 100 * episode + t, a_t = t % 3 (Discrete(3)); the last episode hits its time
+    limit, the others terminate."""
     import minari
 
     directory = tmp_path_factory.mktemp("synthetic")
@@ -34,8 +35,8 @@ def synthetic(tmp_path_factory):
                     observations=(100 * episode + t)[:, None],
                     actions=np.arange(steps) % 3,
                     rewards=[0.0] * steps,
-                    terminations=[False] * (steps - 1) + [True],
-                    truncations=[False] * steps,
+                    terminations=[False] * (steps - 1) + [episode < 2],
+                    truncations=[False] * (steps - 1) + [episode == 2],
                 )
             ]
         )
@@ -77,9 +78,35 @@ def test_cache_is_built_once_and_keyed_by_fingerprint(synthetic, tmp_path):
     second = SequenceDataset(synthetic, 2, cache_root=tmp_path)
     assert second.cache == first.cache
     assert (second.cache / "observations.npy").stat().st_mtime_ns == built
-    assert [p.name for p in tmp_path.iterdir()] == [first.fingerprint]
+    assert [p.name for p in tmp_path.iterdir()] == [f"{first.fingerprint}-v2"]
 
 
 def test_bad_length_is_refused(synthetic, tmp_path):
     with pytest.raises(ValueError, match="sequence length must be a positive integer"):
         SequenceDataset(synthetic, 0, cache_root=tmp_path)
+
+
+def test_terminated_episodes_can_be_held_at_their_goal(synthetic, tmp_path):
+    """With ``absorbing`` steps a terminated episode's last observation repeats under random
+    actions; an episode that ran out of time is not extended."""
+    plain = SequenceDataset(synthetic, 5, cache_root=tmp_path)
+    data = SequenceDataset(synthetic, 5, cache_root=tmp_path, absorbing=3)
+    assert data.terminated.tolist() == [True, True, False]
+    # (8 + 3 - 5 + 1) + (4 + 3 - 5 + 1) + (11 - 5 + 1) windows
+    assert len(data) == 7 + 3 + 7
+    last = [item for item in (data[i] for i in range(len(data)))
+            if item["observations"][0, 0] == 6][0]  # episode 0's last window
+    assert last["mask"].all()
+    assert last["observations"][:, 0].tolist() == [6, 7, 7, 7, 7]
+    np.testing.assert_array_equal(last["actions"][1], np.eye(3)[0])  # the recorded a_6
+    held = last["actions"][2:].numpy()
+    assert (held.sum(1) == 1).all() and (held.max(1) == 1).all()  # one-hot actions
+    held = [item["actions"][1:][item["observations"][1:, 0] == item["observations"][:-1, 0]]
+            for item in (data[i] for i in range(len(data)))]  # a repeated frame: held
+    assert len({tuple(a.tolist()) for a in np.concatenate(held)}) == 3  # drawn, not fixed
+    np.testing.assert_array_equal(data[6]["actions"], data[6]["actions"])  # seeded by index
+    timed_out = [data[i]["observations"][-1, 0] for i in range(len(data))]
+    assert max(timed_out) == 210 and timed_out.count(210) == 1
+    assert len(plain) == 4 + 1 + 7
+    with pytest.raises(ValueError, match="absorbing must be a number of steps >= 0"):
+        SequenceDataset(synthetic, 5, cache_root=tmp_path, absorbing=-1)
