@@ -336,13 +336,16 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         mean = np.array([r[f"{key}_mean"] for r in mine])
         spread = np.array([r[f"{key}_std"] for r in mine])
         axis.plot(budgets, mean, marker="o", label=agent)
-        axis.fill_between(budgets, mean - spread, mean + spread, alpha=0.2)
+        low, high = mean - spread, mean + spread
+        if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
+            low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
+        axis.fill_between(budgets, low, high, alpha=0.2)
     axis.set_xscale("log")
     if key == "success":
         axis.set_ylim(-0.05, 1.05)
     axis.set_xlabel("training episodes")
     axis.set_ylabel("success rate" if key == "success" else "mean return")
-    axis.set_title(f"sample efficiency, {task} (mean and spread over seeds)")
+    axis.set_title(f"sample efficiency, {task} (mean \u00b1 std over seeds)")
     axis.legend()
     figure.tight_layout()
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
