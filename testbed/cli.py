@@ -276,6 +276,15 @@ def cmd_train(args) -> None:
     if args.absorbing < 0:
         raise CommandError(f"--absorbing is a number of steps >= 0, got {args.absorbing}")
     train_config.absorbing = args.absorbing
+    if args.lr_schedule == "cosine" and not args.steps:
+        raise CommandError("--lr-schedule cosine anneals over --steps: give --steps "
+                           "(a run stopped by --minutes alone would not decay)")
+    train_config.lr_schedule = args.lr_schedule
+    if args.overshooting < 0 or args.overshooting_weight < 0:
+        raise CommandError("--overshooting is a horizon >= 0 and --overshooting-weight a "
+                           f"weight >= 0, got {args.overshooting} and {args.overshooting_weight}")
+    train_config.overshooting = args.overshooting
+    train_config.overshooting_weight = args.overshooting_weight
     if args.recurrent_size is not None:
         model_config.recurrent_size = args.recurrent_size
     recorder = None
@@ -698,6 +707,14 @@ def build_parser() -> argparse.ArgumentParser:
                      help="hold each episode that reached its goal at its last observation "
                           "for STEPS more steps, so the model learns the goal is absorbing "
                           "(beyond the paper; 0, the default, trains on the data as recorded)")
+    sub.add_argument("--overshooting", type=int, default=0, metavar="H",
+                     help="add the likelihood of observations imagined H steps open loop "
+                          "(as the planner imagines them) to eq. 8 (beyond the paper; 0: off)")
+    sub.add_argument("--overshooting-weight", type=float, default=1.0, metavar="W",
+                     help="weight of the --overshooting term against eq. 8 (default 1)")
+    sub.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+                     help="cosine: anneal the rate to 0 over --steps, so training ends "
+                          "converged rather than wherever the last noisy step left it")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
     sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                      help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")

@@ -117,6 +117,14 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
                  str(tmp_path / "held"), "--preset", "debug", "--absorbing", "5"]) == 0
     config = json.loads((tmp_path / "held" / "config.json").read_text())
     assert config["train"]["absorbing"] == 5
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "cosine"), "--preset", "debug", "--minutes", "1",
+                 "--lr-schedule", "cosine"]) == 2
+    assert "--lr-schedule cosine anneals over --steps" in capsys.readouterr().err
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "cosine"), "--preset", "debug", "--overshooting", "-3"]) == 2
+    assert "--overshooting is a horizon >= 0" in capsys.readouterr().err
+    assert not (tmp_path / "cosine").exists()
 
 
 def test_bench_gives_the_process_its_cores_back():

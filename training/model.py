@@ -392,10 +392,13 @@ class StateSpaceModel(nn.Module):
 @dataclasses.dataclass
 class LossOptions:
     """Beyond the paper, all off by default: free nats (KL below this many nats is not
-    penalised) and a KL weight (beta)."""
+    penalised), a KL weight (beta) and observation overshooting (see :func:`free_energy`)."""
 
     free_nats: float = 0.0
     kl_weight: float = 1.0
+    overshooting: int = 0  # open-loop horizon H of the multi-step prediction term (0: off)
+    overshooting_weight: float = 1.0
+    overshooting_stride: int = 5  # an open-loop rollout starts every this many steps
 
 
 def free_energy(
@@ -422,4 +425,37 @@ def free_energy(
         nlls.append(-model.likelihood(rollout["states"][:, t]).log_prob(rollout["targets"][:, t]))
     kl = (torch.stack(kls, 1) * mask).sum(1).mean()
     nll = (torch.stack(nlls, 1) * mask).sum(1).mean()
-    return {"loss": options.kl_weight * kl + nll, "kl": kl, "nll": nll}
+    losses = {"loss": options.kl_weight * kl + nll, "kl": kl, "nll": nll}
+    if options.overshooting:
+        overshooting = open_loop_nll(model, rollout, actions, mask, options.overshooting,
+                                     options.overshooting_stride)
+        losses["loss"] = losses["loss"] + options.overshooting_weight * overshooting
+        losses["overshooting"] = overshooting
+    return losses
+
+
+def open_loop_nll(model, rollout, actions, mask, horizon: int, stride: int) -> torch.Tensor:
+    """Observation overshooting: -log p(o_{t+h} | s_{t+h}) for s_{t+h} imagined open loop
+    from the filtered s_t by the transition alone (as the planner imagines), averaged over
+    h = 1..H and summed over start steps t, per sequence, like eq. 8's own likelihood term.
+
+    Eq. 8 trains the transition one step at a time; the planner rolls it 30 to 90 steps, and
+    the errors that compound there are what this term sees. The likelihood's std is held
+    fixed here, so long-horizon errors do not widen the one-step observation model."""
+    states, targets = rollout["states"], rollout["targets"]
+    batch, steps = states.shape[:2]
+    starts = torch.arange(0, steps - 1, stride, device=states.device)
+    state = states[:, starts].flatten(0, 1)
+    total = states.new_zeros(())
+    for h in range(1, horizon + 1):
+        index = starts + h
+        valid = (index < steps).to(states.dtype)
+        if not valid.any():
+            break
+        index = index.clamp(max=steps - 1)
+        state = model.transition(state, actions[:, index].flatten(0, 1)).sample()
+        predicted = model.likelihood(state)
+        nll = -Gaussian(predicted.mean, predicted.std.detach()).log_prob(
+            targets[:, index].flatten(0, 1))
+        total = total + (nll * (mask[:, index] * valid).flatten(0, 1)).sum()
+    return total * stride / (horizon * batch)

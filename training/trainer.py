@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import pathlib
 import shutil
@@ -54,9 +55,28 @@ class TrainConfig:
     free_nats: float = 0.0
     kl_weight: float = 1.0
     absorbing: int = 0  # steps a terminated episode is held at its end (0: the paper's data)
+    overshooting: int = 0  # open-loop horizon of the multi-step prediction term (0: eq. 8)
+    overshooting_weight: float = 1.0
+    lr_schedule: str = "constant"  # or "cosine": anneal to 0 over ``steps`` (a converged end)
+
+    def __post_init__(self):
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
+                             f"got {self.lr_schedule!r}")
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
+
+    def learning_rate_at(self, step: int) -> float:
+        """The rate of optimiser step ``step`` (0-based): a function of the step alone, so a
+        resumed run follows the schedule exactly."""
+        if self.lr_schedule == "cosine":
+            return self.learning_rate * 0.5 * (1 + math.cos(math.pi * min(step, self.steps)
+                                                           / self.steps))
+        return self.learning_rate
+
+
+LR_SCHEDULES = ("constant", "cosine")
 
 
 # ----- presets ------------------------------------------------------------------------------------
@@ -270,7 +290,8 @@ def train(
             indent=1,
         )
     )
-    options = LossOptions(train_config.free_nats, train_config.kl_weight)
+    options = LossOptions(train_config.free_nats, train_config.kl_weight,
+                          train_config.overshooting, train_config.overshooting_weight)
 
     def checkpoint() -> None:
         save_checkpoint(
@@ -302,6 +323,8 @@ def train(
     while step < train_config.steps and (deadline is None or time.perf_counter() < deadline):
         indices = torch.randint(len(dataset), (train_config.batch_size,), generator=sampler)
         batch = _batch(dataset, indices, device)
+        for group in optimiser.param_groups:
+            group["lr"] = train_config.learning_rate_at(step)
         losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"], options)
         optimiser.zero_grad(set_to_none=True)
         losses["loss"].backward()
@@ -315,6 +338,9 @@ def train(
                 "loss": losses["loss"].item(),
                 "kl": losses["kl"].item(),
                 "nll": losses["nll"].item(),
+                **({"overshooting": losses["overshooting"].item()} if "overshooting" in losses
+                   else {}),
+                "learning_rate": optimiser.param_groups[0]["lr"],
                 "sequences_per_second": window_steps * train_config.batch_size / elapsed,
                 "seconds": time.perf_counter() - started,
             }

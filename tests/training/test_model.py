@@ -120,6 +120,54 @@ def test_resume_is_bit_exact(vector_dataset, tmp_path):
     assert losses("split") == losses("straight")
 
 
+def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actions():
+    from training.model import LossOptions, open_loop_nll
+
+    torch.manual_seed(0)
+    model = StateSpaceModel(gym.spaces.Box(-1, 1, (2,)), gym.spaces.Discrete(3),
+                            ModelConfig(state_size=3, hidden_size=8, hidden_layers=1))
+    transition = model.transition
+    model.transition = lambda s, a: Gaussian(transition(s, a).mean, torch.zeros(s.shape))
+    observations = torch.randn(2, 9, 2)
+    actions = torch.nn.functional.one_hot(torch.randint(3, (2, 9)), 3).float()
+    mask = torch.ones(2, 9)
+    mask[1, 6:] = 0  # a padded end
+    rollout = model.observe(observations, actions)
+    horizon, stride = 4, 3
+    expected = 0.0
+    for b in range(2):
+        for t in range(0, 8, stride):
+            state = rollout["states"][b, t][None]
+            for h in range(1, horizon + 1):
+                if t + h >= 9 or not mask[b, t + h]:
+                    break
+                state = model.transition(state, actions[b, t + h][None]).mean
+                expected -= model.likelihood(state).log_prob(observations[b, t + h][None]).item()
+    expected *= stride / (horizon * 2)
+    assert open_loop_nll(model, rollout, actions, mask, horizon, stride).item() == (
+        pytest.approx(expected, rel=1e-5))
+    losses = free_energy(model, observations, actions, mask, LossOptions(overshooting=horizon))
+    assert "overshooting" not in free_energy(model, observations, actions, mask)
+    assert losses["overshooting"].requires_grad
+
+
+def test_cosine_schedule_anneals_the_rate_to_zero_over_the_steps(vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.lr_schedule, train_config.steps, train_config.log_every = "cosine", 40, 10
+    assert train_config.learning_rate_at(0) == train_config.learning_rate
+    assert train_config.learning_rate_at(20) == pytest.approx(train_config.learning_rate / 2)
+    assert train_config.learning_rate_at(40) == pytest.approx(0, abs=1e-12)
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    import json
+
+    logged = [json.loads(x) for x in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [line["learning_rate"] for line in logged] == pytest.approx(
+        [train_config.learning_rate_at(line["step"] - 1) for line in logged])
+    assert logged[-1]["learning_rate"] < logged[0]["learning_rate"] / 50
+    with pytest.raises(ValueError, match="lr_schedule must be one of constant, cosine"):
+        type(train_config)(lr_schedule="linear")
+
+
 def test_checkpoints_of_other_shapes_or_runs_are_refused(vector_dataset, image_dataset, tmp_path):
     model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
     train_config.steps = 5
