@@ -708,8 +708,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "for STEPS more steps, so the model learns the goal is absorbing "
                           "(beyond the paper; 0, the default, trains on the data as recorded)")
     sub.add_argument("--overshooting", type=int, default=0, metavar="H",
-                     help="add the likelihood of observations imagined H steps open loop "
-                          "(as the planner imagines them) to eq. 8 (beyond the paper; 0: off)")
+                     help="add to eq. 8 the fit of observations imagined H steps open loop, "
+                          "as the planner imagines them (beyond the paper; 0: off)")
     sub.add_argument("--overshooting-weight", type=float, default=1.0, metavar="W",
                      help="weight of the --overshooting term against eq. 8 (default 1)")
     sub.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",

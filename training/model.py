@@ -435,13 +435,16 @@ def free_energy(
 
 
 def open_loop_nll(model, rollout, actions, mask, horizon: int, stride: int) -> torch.Tensor:
-    """Observation overshooting: -log p(o_{t+h} | s_{t+h}) for s_{t+h} imagined open loop
-    from the filtered s_t by the transition alone (as the planner imagines), averaged over
-    h = 1..H and summed over start steps t, per sequence, like eq. 8's own likelihood term.
+    """Observation overshooting: the error of observations imagined h = 1..H steps open loop
+    from the filtered s_t by the transition alone (as the planner imagines them), per
+    sequence, on the scale of eq. 8's likelihood term (summed over start steps t, averaged
+    over h).
 
     Eq. 8 trains the transition one step at a time; the planner rolls it 30 to 90 steps, and
-    the errors that compound there are what this term sees. The likelihood's std is held
-    fixed here, so long-horizon errors do not widen the one-step observation model."""
+    the errors that compound there are what this term sees. Each horizon's predictions are
+    scored as a Gaussian whose variance is their own mean squared error (its maximum
+    likelihood value), so the term is half the log of that error per observation dimension:
+    scale-free, it cannot swamp eq. 8 as the one-step likelihood sharpens."""
     states, targets = rollout["states"], rollout["targets"]
     batch, steps = states.shape[:2]
     starts = torch.arange(0, steps - 1, stride, device=states.device)
@@ -449,13 +452,14 @@ def open_loop_nll(model, rollout, actions, mask, horizon: int, stride: int) -> t
     total = states.new_zeros(())
     for h in range(1, horizon + 1):
         index = starts + h
-        valid = (index < steps).to(states.dtype)
-        if not valid.any():
+        weight = (mask[:, index.clamp(max=steps - 1)] * (index < steps)).flatten(0, 1)
+        if not weight.any():
             break
         index = index.clamp(max=steps - 1)
         state = model.transition(state, actions[:, index].flatten(0, 1)).sample()
-        predicted = model.likelihood(state)
-        nll = -Gaussian(predicted.mean, predicted.std.detach()).log_prob(
-            targets[:, index].flatten(0, 1))
-        total = total + (nll * (mask[:, index] * valid).flatten(0, 1)).sum()
-    return total * stride / (horizon * batch)
+        error = (model.likelihood(state).mean - targets[:, index].flatten(0, 1)) ** 2
+        error = error.flatten(1)
+        squared = (error * weight[:, None]).sum(0) / weight.sum()  # per observation dimension
+        nll = 0.5 * (torch.log(2 * math.pi * squared + 1e-12) + 1).sum()
+        total = total + nll * weight.sum() * stride / batch
+    return total / horizon

@@ -1,5 +1,7 @@
 """The state-space model, its free-energy loss and the trainer's checkpoints."""
 
+import math
+
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -134,7 +136,7 @@ def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actio
     mask[1, 6:] = 0  # a padded end
     rollout = model.observe(observations, actions)
     horizon, stride = 4, 3
-    expected = 0.0
+    errors = {h: [] for h in range(1, horizon + 1)}
     for b in range(2):
         for t in range(0, 8, stride):
             state = rollout["states"][b, t][None]
@@ -142,7 +144,11 @@ def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actio
                 if t + h >= 9 or not mask[b, t + h]:
                     break
                 state = model.transition(state, actions[b, t + h][None]).mean
-                expected -= model.likelihood(state).log_prob(observations[b, t + h][None]).item()
+                errors[h].append((model.likelihood(state).mean[0] - observations[b, t + h]) ** 2)
+    expected = 0.0
+    for squared in errors.values():  # each horizon: a Gaussian of its own mean squared error
+        variance = torch.stack(squared).mean(0)
+        expected += 0.5 * (torch.log(2 * math.pi * variance) + 1).sum().item() * len(squared)
     expected *= stride / (horizon * 2)
     assert open_loop_nll(model, rollout, actions, mask, horizon, stride).item() == (
         pytest.approx(expected, rel=1e-5))
