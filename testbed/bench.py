@@ -249,6 +249,11 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             rows.append(_row(f"{name}, loop/batched", "x",
                              [statistics.median(looped) / statistics.median(batched)],
                              renderer="n/a", cpu=cpu))
+            finer = Planner(model, discrete_policies(2), preference,  # the same 90 steps
+                            PlannerConfig(horizon=15, depth=6, samples=100))
+            rows.append(_row("decision, mountain car K=15 D=6 N=100 P=2, batched", "ms",
+                             _decision_ms(lambda: finer.plan(belief), repeats, 3),
+                             renderer="n/a", cpu=cpu))
             pixels = StateSpaceModel(gym.spaces.Box(0, 255, (96, 96, 3), np.uint8),
                                      gym.spaces.Box(np.array([-1, 0, 0], np.float32),
                                                     np.array([1, 1, 1], np.float32)),
