@@ -452,10 +452,11 @@ def open_loop_nll(model, rollout, actions, mask, horizon: int, stride: int) -> t
     total = states.new_zeros(())
     for h in range(1, horizon + 1):
         index = starts + h
-        weight = (mask[:, index.clamp(max=steps - 1)] * (index < steps)).flatten(0, 1)
+        inside = index < steps
+        index = index.clamp(max=steps - 1)
+        weight = (mask[:, index] * inside).flatten(0, 1)
         if not weight.any():
             break
-        index = index.clamp(max=steps - 1)
         state = model.transition(state, actions[:, index].flatten(0, 1)).sample()
         error = (model.likelihood(state).mean - targets[:, index].flatten(0, 1)) ** 2
         error = error.flatten(1)
