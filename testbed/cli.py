@@ -684,7 +684,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--fps", type=float, default=30.0)
     sub.set_defaults(run=cmd_dataset_render)
 
-    from training import PRESETS
+    from training import LR_SCHEDULES, PRESETS
 
     sub = commands.add_parser("train", help="train the state-space model on a dataset",
                               epilog="example: testbed train testbed/MountainCar-v1 "
@@ -712,7 +712,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "as the planner imagines them (beyond the paper; 0: off)")
     sub.add_argument("--overshooting-weight", type=float, default=1.0, metavar="W",
                      help="weight of the --overshooting term against eq. 8 (default 1)")
-    sub.add_argument("--lr-schedule", choices=("constant", "cosine"), default="constant",
+    sub.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
                      help="cosine: anneal the rate to 0 over --steps, so training ends "
                           "converged rather than wherever the last noisy step left it")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")

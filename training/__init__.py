@@ -6,3 +6,5 @@ through ``gymnasium.make`` and datasets only through their files, never mujoco.
 
 #: Training presets (see training.trainer.preset); here so the CLI can list them without torch.
 PRESETS = ("paper", "cpu", "debug")
+#: Learning-rate schedules of TrainConfig.lr_schedule, here for the same reason.
+LR_SCHEDULES = ("constant", "cosine")

@@ -23,6 +23,7 @@ import gymnasium as gym
 import torch
 
 from testbed.faults import fault_point
+from training import LR_SCHEDULES
 from training.data import SequenceDataset
 from training.model import (
     LossOptions,
@@ -74,9 +75,6 @@ class TrainConfig:
             return self.learning_rate * 0.5 * (1 + math.cos(math.pi * min(step, self.steps)
                                                            / self.steps))
         return self.learning_rate
-
-
-LR_SCHEDULES = ("constant", "cosine")
 
 
 # ----- presets ------------------------------------------------------------------------------------
