@@ -513,6 +513,17 @@ def _recorder(args, model, labels):
         raise CommandError(f"--strip: {error}") from error
 
 
+def _budgets(text: str) -> list[int]:
+    try:
+        budgets = [int(b) for b in text.split(",")]
+    except ValueError:
+        budgets = []
+    if not budgets or min(budgets) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated episode counts, e.g. 10,100; "
+                                         f"got {text!r}")
+    return budgets
+
+
 def cmd_experiment(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import experiment
@@ -520,7 +531,8 @@ def cmd_experiment(args) -> None:
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
                        ray_address=args.ray,
-                       agents=args.agents.split(",") if args.agents else None)
+                       agents=args.agents.split(",") if args.agents else None,
+                       budgets=args.budgets)
     except ValueError as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
@@ -785,6 +797,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="run the cells on Ray (no address: a local instance)")
     sub.add_argument("--out", required=True, help="experiment folder (finished cells are kept)")
     sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
+    sub.add_argument("--budgets", type=_budgets, metavar="N[,N...]",
+                     help="run only these budgets (episodes), e.g. 100")
     sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",

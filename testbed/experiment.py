@@ -29,6 +29,19 @@ TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDisc
 
 
 @dataclasses.dataclass(frozen=True)
+class ActiveInferenceArm:
+    """How one active-inference agent is trained and plans: the paper's arm, or one with
+    this project's departures (README, "Leaving the valley from rest")."""
+
+    train_preset: str  # the model's training preset
+    train_steps: int | None  # optimiser steps (a count, not minutes: cells are reproducible)
+    planner: dict  # PlannerConfig fields: K, D, N, rho
+    absorbing: int = 0  # TrainConfig.absorbing: steps a terminated episode is held at its end
+    overshooting: int = 0  # TrainConfig.overshooting: open-loop horizon of the extra term
+    risk_metric: str = "latent"  # or "whitened" over the cell's own training data
+
+
+@dataclasses.dataclass(frozen=True)
 class Protocol:
     """What one preset runs; every SB3 setting the paper leaves open is stated here."""
 
@@ -36,9 +49,7 @@ class Protocol:
     agents: tuple[str, ...]
     evaluation_episodes: int
     max_steps: int | None  # episode cap for training and evaluation (None: the registered one)
-    train_preset: str  # the active-inference model's training preset
-    train_steps: int | None  # optimiser steps (a count, not minutes: cells are reproducible)
-    planner: dict  # K, D, N, rho for the active-inference arm
+    active_inference: dict[str, ActiveInferenceArm]  # agent name -> arm, for those in agents
     dqn: dict  # stable-baselines3 DQN settings
 
 
@@ -50,20 +61,38 @@ RACING_DQN = {"learning_rate": 1e-4, "gamma": 0.99, "buffer_size": 20_000, "lear
               "target_update_interval": 1000, "train_freq": 4, "batch_size": 32,
               "optimize_memory_usage": False}
 
+MOUNTAIN_CAR_PLANNER = {"horizon": 30, "depth": 3, "samples": 100, "rho": 0.1}
+#: the mountain car's two active-inference arms: the paper's, and the absorbing goal, observation
+#: overshooting and a whitened risk on a finer tree, which leave the valley from rest
+MOUNTAIN_CAR_ARMS = {
+    "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
+    "active-inference-plus": ActiveInferenceArm(
+        "cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon": 15, "depth": 6}, absorbing=50,
+        overshooting=30, risk_metric="whitened"),
+}
+MOUNTAIN_CAR_SMOKE_ARMS = {
+    name: dataclasses.replace(arm, train_preset="debug", train_steps=None,
+                              planner={"horizon": 3, "depth": 2, "samples": 8, "rho": 0.1},
+                              absorbing=min(arm.absorbing, 5),
+                              overshooting=min(arm.overshooting, 3))
+    for name, arm in MOUNTAIN_CAR_ARMS.items()}
+RACING_ARMS = {"active-inference": ActiveInferenceArm(
+    "cpu", 3000, {"horizon": 10, "depth": 2, "samples": 2, "rho": 1e-4})}
+
 PROTOCOLS = {
     ("mountain-car", "paper"): Protocol(
-        (10, 100, 1000, 10000), ("active-inference", "dqn-state", "dqn-stack4"), 100, None,
-        "cpu", 6000, {"horizon": 30, "depth": 3, "samples": 100, "rho": 0.1}, MOUNTAIN_CAR_DQN),
+        (10, 100, 1000, 10000), (*MOUNTAIN_CAR_ARMS, "dqn-state", "dqn-stack4"), 100, None,
+        MOUNTAIN_CAR_ARMS, MOUNTAIN_CAR_DQN),
     ("mountain-car", "smoke"): Protocol(
-        (1, 2), ("active-inference", "dqn-state", "dqn-stack4"), 2, 60, "debug", None,
-        {"horizon": 3, "depth": 2, "samples": 8, "rho": 0.1},
-        {**MOUNTAIN_CAR_DQN, "learning_starts": 20, "buffer_size": 1000}),
+        (1, 2), (*MOUNTAIN_CAR_SMOKE_ARMS, "dqn-state", "dqn-stack4"), 2, 60,
+        MOUNTAIN_CAR_SMOKE_ARMS, {**MOUNTAIN_CAR_DQN, "learning_starts": 20, "buffer_size": 1000}),
     ("racing", "paper"): Protocol(
-        (10, 100, 1000), ("active-inference", "dqn-cnn"), 100, None, "cpu", 3000,
-        {"horizon": 10, "depth": 2, "samples": 2, "rho": 1e-4}, RACING_DQN),
+        (10, 100, 1000), ("active-inference", "dqn-cnn"), 100, None, RACING_ARMS, RACING_DQN),
     ("racing", "smoke"): Protocol(
-        (1,), ("active-inference", "dqn-cnn"), 1, 20, "debug", None,
-        {"horizon": 2, "depth": 1, "samples": 2, "rho": 1e-4},
+        (1,), ("active-inference", "dqn-cnn"), 1, 20,
+        {"active-inference": dataclasses.replace(
+            RACING_ARMS["active-inference"], train_preset="debug", train_steps=None,
+            planner={"horizon": 2, "depth": 1, "samples": 2, "rho": 1e-4})},
         {**RACING_DQN, "learning_starts": 5, "buffer_size": 200}),
 }
 
@@ -183,24 +212,27 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     import minari
 
     space = minari.MinariDataset(data).observation_space
-    model_config, train_config = trainer.preset(protocol.train_preset, space)
-    if protocol.train_steps:
-        train_config.steps = protocol.train_steps
+    arm = protocol.active_inference[cell.agent]
+    model_config, train_config = trainer.preset(arm.train_preset, space)
+    if arm.train_steps:
+        train_config.steps = arm.train_steps
     train_config.seed = cell.seed
+    train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
     trainer.train(data, work / "model", model_config, train_config, cache_root=work / "cache")
     model = trainer.load_model(work / "model", env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     kind = "first" if cell.task == "racing" else "end"
     preference = agents.preference_from_demonstration(model, observations, actions, kind=kind)
+    metric = agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened" else None
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
-                                        PlannerConfig(**protocol.planner), seed=cell.seed)
+                                        PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
     return _evaluate(env, agent.act, protocol.evaluation_episodes)
 
 
 def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     """Run one cell and store its result atomically; returns the result."""
     started = time.perf_counter()
-    if cell.agent == "active-inference":
+    if cell.agent in protocol.active_inference:
         with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:  # off the results tree
             result = run_active_inference(cell, protocol, pathlib.Path(work))
     else:
@@ -228,13 +260,22 @@ def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
 
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
-        progress=print, agents: list[str] | None = None) -> list[dict]:
-    """Run every missing cell (of ``agents`` only, if given), then write the tables and the
-    figure; returns all results. Two runs may share ``out``: cells are written atomically."""
+        progress=print, agents: list[str] | None = None,
+        budgets: list[int] | None = None) -> list[dict]:
+    """Run every missing cell (of ``agents`` and ``budgets`` only, if given), then write the
+    tables and the figure; returns all results. Two runs may share ``out``: cells are
+    written atomically."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
     protocol = PROTOCOLS[task, preset]
+    unknown = set(agents or ()) - set(protocol.agents)
+    if unknown:
+        raise ValueError(f"unknown agents {sorted(unknown)}; {task} has {list(protocol.agents)}")
+    unknown_budgets = set(budgets or ()) - set(protocol.budgets)
+    if unknown_budgets:
+        raise ValueError(f"unknown budgets {sorted(unknown_budgets)}; {task} {preset} has "
+                         f"{list(protocol.budgets)}")
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
@@ -248,12 +289,9 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
                              f"experiment on {previous.get('env_id', 'an older env version')}, "
                              f"not {manifest['env_id']}; use another --out")
     manifest_path.write_text(json.dumps(manifest, indent=1))
-    unknown = set(agents or ()) - set(protocol.agents)
-    if unknown:
-        raise ValueError(f"unknown agents {sorted(unknown)}; {task} has {list(protocol.agents)}")
     todo = [c for c in cells_for(task, protocol, seeds)
             if not (out / "cells" / f"{c.name}.json").is_file()
-            and (not agents or c.agent in agents)]
+            and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)]
     todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
     # is a whole low-budget column
     done = sum((out / "cells" / f"{c.name}.json").is_file()

@@ -3,6 +3,8 @@
 import csv
 import json
 
+import pytest
+
 from testbed.cli import main
 
 
@@ -12,10 +14,10 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
             "--seeds", "2", "--workers", "2", "--out", str(out)]
     assert main(argv) == 0
     cells = sorted((out / "cells").glob("*.json"))
-    assert len(cells) == 3 * 2 * 2  # agents x budgets x seeds
+    agents = ("active-inference", "active-inference-plus", "dqn-state", "dqn-stack4")
+    assert len(cells) == len(agents) * 2 * 2  # agents x budgets x seeds
     rows = list(csv.DictReader(open(out / "results.csv")))
-    assert {(r["agent"], r["budget"]) for r in rows} == {
-        (a, b) for a in ("active-inference", "dqn-state", "dqn-stack4") for b in ("1", "2")}
+    assert {(r["agent"], r["budget"]) for r in rows} == {(a, b) for a in agents for b in ("1", "2")}
     assert all(r["seeds"] == "2" for r in rows)
     assert (out / "figure.png").stat().st_size > 1000
     dqn = json.loads((out / "cells" / "dqn-state-2ep-seed1.json").read_text())
@@ -25,7 +27,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
-    assert "1 cells to run, 11 already done" in capsys.readouterr().out
+    assert "1 cells to run, 15 already done" in capsys.readouterr().out
     after = json.loads(aif.read_text())
     assert {k: v for k, v in after.items() if k != "wall_seconds"} == \
         {k: v for k, v in before.items() if k != "wall_seconds"}
@@ -58,3 +60,56 @@ def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypat
     result = run_dqn(Cell("mountain-car", "dqn-state", 1, 0), PROTOCOLS[("mountain-car", "smoke")])
     assert 0 <= result["success_rate"] <= 1
     assert not list(tmp_path.glob("SB3-*"))
+
+
+def test_the_plus_arm_trains_with_its_departures_and_plans_in_the_whitened_latent(monkeypatch,
+                                                                                  tmp_path):
+    from testbed import experiment
+    from training import agent as agents
+    from training import trainer
+
+    seen = {}
+    train = trainer.train
+
+    def spy_train(data, run, model_config, train_config, **kwargs):
+        seen["train"] = train_config
+        return train(data, run, model_config, train_config, **kwargs)
+
+    built = agents.ActiveInferenceAgent
+
+    def spy_agent(*args, **kwargs):
+        seen.setdefault("metrics", []).append(kwargs.get("metric"))
+        return built(*args, **kwargs)
+
+    monkeypatch.setattr(trainer, "train", spy_train)
+    monkeypatch.setattr(agents, "ActiveInferenceAgent", spy_agent)
+    protocol = experiment.PROTOCOLS[("mountain-car", "smoke")]
+    arm = protocol.active_inference["active-inference-plus"]
+    cell = experiment.Cell("mountain-car", "active-inference-plus", 1, 0)
+    result = experiment.run_active_inference(cell, protocol, tmp_path)
+    trained = seen["train"]
+    assert (trained.absorbing, trained.overshooting) == (arm.absorbing, arm.overshooting)
+    assert arm.absorbing > 0 and arm.overshooting > 0
+    assert seen["metrics"][0] is not None  # the whitened latent, not the raw one
+    assert 0 <= result["success_rate"] <= 1
+
+
+def test_unknown_agents_or_budgets_are_refused_before_the_folder_is_made(tmp_path, capsys):
+    out = tmp_path / "se"
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--out", str(out)]
+    assert main([*base, "--budgets", "1,5"]) == 2
+    assert "unknown budgets [5]; mountain-car smoke has [1, 2]" in capsys.readouterr().err
+    assert main([*base, "--agents", "dqn-cnn"]) == 2
+    assert not out.exists()
+    with pytest.raises(SystemExit):
+        main([*base, "--budgets", "ten"])
+    assert "expected comma-separated episode counts" in capsys.readouterr().err
+
+
+def test_budgets_select_the_cells_that_run(tmp_path, capsys):
+    out = tmp_path / "se"
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+                 "--seeds", "1", "--agents", "dqn-state", "--budgets", "2", "--out",
+                 str(out)]) == 0
+    assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
