@@ -583,7 +583,7 @@ def cmd_demo(args) -> None:
         ["generate", env_id, "--episodes", str(args.data_episodes), "--policy", "switching",
          "--seed", str(args.seed), "--workers", "2", "--out", str(data), "--overwrite"],
         ["train", env_id, "--data", str(data), "--out", str(run), "--preset", "cpu",
-         "--minutes", str(args.minutes), "--seed", str(args.seed)],
+         "--steps", str(args.steps), "--seed", str(args.seed)],
         ["run", env_id, "--model", str(run), "--from-expert", "--episodes", str(args.episodes),
          "--seed", str(args.seed), "--video", str(out / "agent.mp4"), "--rrd",
          str(out / "agent.rrd"), "--summary", str(out / "run-summary.json")],
@@ -816,7 +816,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--variant", choices=sorted(DEMO_VARIANTS), default="random-velocity",
                      help="start velocity: random in [-3, 3] (solved, with some models) or zero "
                           "(it does not yet)")
-    sub.add_argument("--minutes", type=float, default=6.0, help="training time")
+    sub.add_argument("--steps", type=_positive, default=4500,
+                     help="training steps (a count, not minutes, so a seed gives one model; "
+                          "4,500 take about 6 minutes on 2 cores)")
     sub.add_argument("--data-episodes", type=_positive, default=100)
     sub.add_argument("--episodes", type=_positive, default=10, help="agent episodes")
     sub.set_defaults(run=cmd_demo)

@@ -249,10 +249,11 @@ def test_bench_rows_for_racing_and_the_planner(capsys):
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("RERUN_ANALYTICS", "0")
     out = tmp_path / "demo"
-    assert main(["demo", "--out", str(out), "--minutes", "0.05", "--data-episodes", "4",
+    assert main(["demo", "--out", str(out), "--steps", "20", "--data-episodes", "4",
                  "--episodes", "1"]) == 0
     printed = capsys.readouterr().out
     assert "$ testbed generate" in printed and "$ testbed train" in printed
+    assert "--steps 20 --seed 0" in printed  # a step count: the same seed gives the same model
     assert "demo: success rate" in printed and "full protocol:" in printed
     assert "$ testbed generate testbed/MountainCarRandomVelocity-v1" in printed  # the default
     summary = json.loads((out / "run-summary.json").read_text())
