@@ -355,6 +355,13 @@ def cmd_run(args) -> None:
     except ValueError as error:
         raise CommandError(str(error)) from error
     env_kwargs = _run_env_kwargs(args.model)
+    checkpoint = pathlib.Path(args.checkpoint) if args.checkpoint else pathlib.Path(args.model)
+    if args.checkpoint and not checkpoint.is_file():
+        raise CommandError(f"--checkpoint {checkpoint} is not a file; snapshots of the run are "
+                           f"{pathlib.Path(args.model) / 'snapshots'}/step-N.pt "
+                           "(testbed train --snapshot-every)")
+    # what a snapshot's agent writes is named after it, beside the final model's own files
+    suffix = f"-{checkpoint.stem}" if args.checkpoint else ""
     reset_options = _env_kwargs(args.reset_option, "--reset-option") or None
     if args.video:
         from viz.video import check_video_path
@@ -366,7 +373,7 @@ def cmd_run(args) -> None:
     env = gym.make(env_id, **env_kwargs)
     torch.manual_seed(args.seed)
     try:
-        model = load_model(args.model, env.observation_space, env.action_space)
+        model = load_model(checkpoint, env.observation_space, env.action_space)
     except CheckpointError as error:
         raise CommandError(str(error)) from error
     state_size = model.state_dim
@@ -394,7 +401,7 @@ def cmd_run(args) -> None:
                                "preference; pass --preference or --preference-kind first|spread")
         preference = agents.preference_from_demonstration(
             model, observations, actions, kind=args.preference_kind)
-        path = pathlib.Path(args.model) / "preference.json"
+        path = pathlib.Path(args.model) / f"preference{suffix}.json"
         agents.save_preference(path, preference, metric, env_id=env_id,
                                kind=args.preference_kind, demonstration_steps=len(actions))
         print(f"preference from a {len(actions)}-step demonstration: {path}")
@@ -438,7 +445,7 @@ def cmd_run(args) -> None:
 
                 stem = "first-decision" if steps == 0 else f"decision-step{steps}"
                 bars = policy_bars(agent.last_plan, labels,
-                                   pathlib.Path(args.model) / f"{stem}-rho{args.rho:g}.png",
+                                   pathlib.Path(args.model) / f"{stem}-rho{args.rho:g}{suffix}.png",
                                    f"{name}, K={args.K} D={args.D} N={args.N} "
                                    f"rho={args.rho:g}")
                 print(f"wrote {bars}")
@@ -477,7 +484,7 @@ def cmd_run(args) -> None:
                "planner": dataclasses_asdict(config),
                "risk_metric": "latent" if metric is None else "whitened",
                "seed": args.seed, "results": results}
-    out = pathlib.Path(args.summary or pathlib.Path(args.model) / "run-summary.json")
+    out = pathlib.Path(args.summary or pathlib.Path(args.model) / f"run-summary{suffix}.json")
     out.write_text(json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
           f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
@@ -745,6 +752,9 @@ def build_parser() -> argparse.ArgumentParser:
                "--episodes 100 --explain")
     sub.add_argument("env_id")
     sub.add_argument("--model", required=True, help="run folder of testbed train")
+    sub.add_argument("--checkpoint", metavar="FILE",
+                     help="act with this snapshot of the run (RUN/snapshots/step-N.pt) instead "
+                          "of RUN/checkpoint.pt; its preference and summary are named after it")
     source = sub.add_mutually_exclusive_group()
     source.add_argument("--preference", help="a preference JSON file")
     source.add_argument("--from-expert", action="store_true",

@@ -311,3 +311,23 @@ def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_p
     assert [row["agent"].split(" H=")[0] for row in rows] == [
         "random", "demonstrator", "active inference", "active inference"]
     assert all(0 <= row["in_aisle"] <= 1 and row["collisions"] >= 0 for row in rows)
+
+
+def test_run_acts_with_a_snapshot_and_names_its_files_after_it(tmp_path, capsys):
+    data, run = tmp_path / "data", tmp_path / "run"
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "3", "--max-steps", "20",
+                 "--out", str(data)]) == 0
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
+                 "--preset", "debug", "--steps", "20", "--snapshot-every", "10"]) == 0
+    snapshot = run / "snapshots" / "step-00000010.pt"
+    base = ["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1", "--K", "2",
+            "--D", "1", "--N", "4", "--max-steps", "3"]
+    assert main([*base, "--checkpoint", str(run / "snapshots" / "step-7.pt")]) == 2
+    assert "snapshots of the run are" in capsys.readouterr().err
+    assert main([*base, "--checkpoint", str(snapshot)]) == 0
+    assert (run / "run-summary-step-00000010.json").is_file()
+    assert not (run / "preference.json").exists()  # the final model's files are left alone
+    from_snapshot = json.loads((run / "preference-step-00000010.json").read_text())
+    assert main(base) == 0
+    final = json.loads((run / "preference.json").read_text())
+    assert final["mean"] != from_snapshot["mean"]  # each model's own latent
