@@ -602,10 +602,12 @@ def cmd_demo(args) -> None:
     summary = json.loads((out / "run-summary.json").read_text())
     print(f"demo: success rate {summary['success_rate']:.2f} over {summary['episodes']} "
           f"episodes of {env_id} (the paper's target is 0.9; README, 'Acting')")
+    # the longer training that met the 90% target (README, "Leaving the valley from rest")
+    planner = " --risk-metric whitened --K 15 --D 6" if args.variant == "zero-velocity" else ""
     print(f"full protocol: testbed generate {env_id} --episodes 100 --policy switching --out "
           f"data/mc && testbed train {env_id} --data data/mc --out runs/mc --preset cpu "
-          f"--minutes 10 && testbed run {env_id} --model runs/mc --from-expert --episodes 100 "
-          "--explain")
+          f"--steps 10000 --absorbing 50 --overshooting 30 && testbed run {env_id} --model "
+          f"runs/mc --from-expert --episodes 100{planner} --explain")
 
 
 #: ``testbed demo --variant``: the paper's two mountain cars (figures 6 and 7).
@@ -825,7 +827,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--variant", choices=sorted(DEMO_VARIANTS), default="random-velocity",
                      help="start velocity: random in [-3, 3] (solved, with some models) or zero "
-                          "(it does not yet)")
+                          "(the demo's short training does not leave the valley from rest; "
+                          "the full protocol it prints does)")
     sub.add_argument("--steps", type=_positive, default=4500,
                      help="training steps (a count, not minutes, so a seed gives one model; "
                           "4,500 take about 6 minutes on 2 cores)")

@@ -254,6 +254,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     printed = capsys.readouterr().out
     assert "$ testbed generate" in printed and "$ testbed train" in printed
     assert "--steps 20 --seed 0" in printed  # a step count: the same seed gives the same model
+    assert "--steps 10000 --absorbing 50 --overshooting 30" in printed.split("full protocol:")[1]
     assert "demo: success rate" in printed and "full protocol:" in printed
     assert "$ testbed generate testbed/MountainCarRandomVelocity-v1" in printed  # the default
     summary = json.loads((out / "run-summary.json").read_text())
