@@ -368,6 +368,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     key = "success" if task == "mountain-car" else "return"
     figure, axis = plt.subplots(figsize=(6, 4), dpi=120)
     rows = summarise(results)
+    most_seeds = max((r["seeds"] for r in rows), default=0)
     for agent in sorted({r["agent"] for r in rows}):
         mine = [r for r in rows if r["agent"] == agent]
         budgets = [r["budget"] for r in mine]
@@ -378,12 +379,18 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
         axis.fill_between(budgets, low, high, alpha=0.2)
+        for row, value in zip(mine, mean, strict=True):  # a partial grid says so
+            if row["seeds"] < most_seeds:
+                axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
+                              (row["budget"], value), textcoords="offset points", xytext=(5, 4),
+                              fontsize=8)
     axis.set_xscale("log")
     if key == "success":
         axis.set_ylim(-0.05, 1.05)
     axis.set_xlabel("training episodes")
     axis.set_ylabel("success rate" if key == "success" else "mean return")
-    axis.set_title(f"sample efficiency, {task} (mean \u00b1 std over seeds)")
+    axis.set_title(f"sample efficiency, {task}: mean \u00b1 std over {most_seeds} seeds "
+                   "unless marked", fontsize=10)
     axis.legend()
     figure.tight_layout()
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
