@@ -377,6 +377,12 @@ def cmd_run(args) -> None:
     except CheckpointError as error:
         raise CommandError(str(error)) from error
     state_size = model.state_dim
+    if args.first_belief == "bayes":
+        if model.is_image:
+            raise CommandError("--first-belief bayes decodes every candidate state along every "
+                               "training episode, which is for vector observations; this model "
+                               "reads pixels: use --first-belief filter")
+        first_belief_data = _training_data(args.model, "--first-belief bayes")
     metric = None
     if args.preference:
         try:
@@ -405,8 +411,14 @@ def cmd_run(args) -> None:
         agents.save_preference(path, preference, metric, env_id=env_id,
                                kind=args.preference_kind, demonstration_steps=len(actions))
         print(f"preference from a {len(actions)}-step demonstration: {path}")
+    initial_states = None
+    if args.first_belief == "bayes":
+        initial_states = agents.initial_states_from_dataset(model, first_belief_data)
+        print(f"first belief: Bayes' rule on o_0 over the {len(initial_states)} initial states "
+              f"of {first_belief_data}")
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
-                                        seed=args.seed, metric=metric)
+                                        seed=args.seed, metric=metric,
+                                        initial_states=initial_states)
     labels = getattr(env.unwrapped, "action_labels", None)
     if labels is None or len(labels) != len(agent.env_actions):
         labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
@@ -483,7 +495,7 @@ def cmd_run(args) -> None:
                "mean_steps": float(np.mean([r["steps"] for r in results])),
                "planner": dataclasses_asdict(config),
                "risk_metric": "latent" if metric is None else "whitened",
-               "seed": args.seed, "results": results}
+               "first_belief": args.first_belief, "seed": args.seed, "results": results}
     out = pathlib.Path(args.summary or pathlib.Path(args.model) / f"run-summary{suffix}.json")
     out.write_text(json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
@@ -493,14 +505,21 @@ def cmd_run(args) -> None:
     return summary
 
 
-def _whitening_for(model, run):
-    """The whitening of the run's own training data (``RUN/config.json`` names it)."""
-    from training import agent as agents
-
+def _training_data(run, option: str) -> str:
+    """The dataset folder the run was trained on (``RUN/config.json`` names it), for
+    ``option``, which reads it."""
     data = json.loads((pathlib.Path(run) / "config.json").read_text()).get("data")
     if not data or not pathlib.Path(data).is_dir():
-        raise CommandError(f"--risk-metric whitened reads the run's training data, and "
+        raise CommandError(f"{option} reads the run's training data, and "
                            f"{data!r} (from {run}/config.json) is not a dataset folder")
+    return data
+
+
+def _whitening_for(model, run):
+    """The whitening of the run's own training data."""
+    from training import agent as agents
+
+    data = _training_data(run, "--risk-metric whitened")
     metric = agents.whitening_from_dataset(model, data)
     print(f"risk measured in the latent whitened over {data}")
     return metric
@@ -778,6 +797,10 @@ def build_parser() -> argparse.ArgumentParser:
                           "likelihood's expected entropy")
     sub.add_argument("--selection", choices=("argmin", "sample"), default="argmin",
                      help="the lowest G (the paper's) or a draw from softmax(-gamma G)")
+    sub.add_argument("--first-belief", choices=("filter", "bayes"), default="filter",
+                     help="the belief after o_0: the filter's q(s_0 | o_0) (the paper's) or "
+                          "Bayes' rule on o_0 with the training episodes' initial states as "
+                          "the prior (it keeps what o_0 leaves open, e.g. the start velocity)")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")

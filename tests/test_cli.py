@@ -275,6 +275,19 @@ def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_pat
     steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
     size = json.loads((run / "config.json").read_text())["model"]["image_size"]
     assert frames.shape[:3] == (steps, size, 3 * size + 4)
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--first-belief",
+                 "bayes"]) == 2
+    assert "for vector observations; this model reads pixels" in capsys.readouterr().err
+
+
+def test_run_starts_from_the_bayes_first_belief_over_the_training_starts(tmp_path, capsys):
+    _, run = _debug_run(tmp_path, "state", 4, 30)
+    capsys.readouterr()
+    base = ["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1", "--K", "2",
+            "--D", "1", "--N", "8", "--max-steps", "2", "--first-belief", "bayes"]
+    assert main(base) == 0
+    assert "over the 4 initial states of" in capsys.readouterr().out
+    assert json.loads((run / "run-summary.json").read_text())["first_belief"] == "bayes"
 
 
 def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatch):

@@ -76,6 +76,59 @@ def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
     return RiskMetric.whitening(torch.cat(states), floor=float(torch.cat(noise).mean()))
 
 
+@torch.no_grad()
+def smoothed_initial_states(model, candidates: torch.Tensor, episodes, steps: int = 10,
+                            chunk: int = 16) -> torch.Tensor:
+    """Each episode's first state as its first ``steps + 1`` observations tell it: the
+    candidate (C, S) whose mean rollout under the episode's actions best explains them.
+
+    ``episodes`` yields (observations (T+1, ...) prepared for the model, action vectors
+    (T, A)). The amortised filter cannot give this: q(s_0 | o_0) sees one observation, so it
+    guesses what o_0 leaves open (mountain car's velocity). Candidates should be states the
+    model has visited (posterior means over its data), so that rollouts stay where the
+    transition was trained. Returns (E, S).
+    """
+    if candidates.ndim != 2 or len(candidates) < 1:
+        raise ValueError(f"candidates must be (C, state_size), got {tuple(candidates.shape)}")
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    chosen = []
+    for observations, actions in episodes:
+        horizon = min(steps, len(actions), len(observations) - 1)
+        states = candidates
+        score = model.likelihood(states).log_prob(
+            observations[0].expand(len(states), *observations.shape[1:]))
+        for t in range(horizon):
+            states = model.transition(states, actions[t].expand(len(states), -1)).mean
+            score = score + model.likelihood(states).log_prob(
+                observations[t + 1].expand(len(states), *observations.shape[1:]))
+        chosen.append(candidates[int(torch.argmax(score))])
+    return torch.stack(chosen)
+
+
+@torch.no_grad()
+def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 10,
+                                candidates: int = 4000, seed: int = 0) -> torch.Tensor:
+    """:func:`smoothed_initial_states` of every episode of a dataset (the model's training
+    data), the candidates a seeded draw of ``candidates`` posterior means over it: samples
+    of the initial-state distribution, as the model's latent space holds it."""
+    import minari
+
+    if model.is_image:
+        raise ValueError("initial states are found by decoding every candidate state at every "
+                         "step of every episode, which is for vector observations; this model "
+                         "reads pixels")
+    episodes, pool = [], []
+    for episode in minari.MinariDataset(str(directory)).iterate_episodes():
+        observations = model.prepare_observations(torch.as_tensor(episode.observations))
+        actions = torch.as_tensor(action_vectors(np.asarray(episode.actions), model.action_space))
+        episodes.append((observations, actions))
+        pool.append(posterior_states(model, episode.observations, episode.actions))
+    pool = torch.cat(pool)
+    order = torch.randperm(len(pool), generator=torch.Generator().manual_seed(seed))
+    return smoothed_initial_states(model, pool[order[:candidates]], episodes, steps)
+
+
 def save_preference(path, preference: Gaussian, metric: RiskMetric | None = None,
                     **provenance) -> None:
     """Atomically; ``metric``, if given, is stored with it (the std is read in its
@@ -119,7 +172,15 @@ class ActiveInferenceAgent:
 
     def __init__(self, model: StateSpaceModel, preference: Gaussian, action_space: gym.Space,
                  config: PlannerConfig | None = None, seed: int = 0,
-                 metric: RiskMetric | None = None):
+                 metric: RiskMetric | None = None, initial_states: torch.Tensor | None = None):
+        """``initial_states`` (E, S), e.g. :func:`initial_states_from_dataset`: the first
+        belief is Bayes' rule on o_0 with them as the prior (resampled by the likelihood of
+        o_0), not the filter's q(s_0 | o_0); later steps filter as usual."""
+        if initial_states is not None and (initial_states.ndim != 2
+                                           or initial_states.shape[1] != model.state_dim):
+            raise ValueError(f"initial_states must be (E, {model.state_dim}), got "
+                             f"{tuple(initial_states.shape)}")
+        self.initial_states = initial_states
         self.model = model.eval()
         self.config = config or PlannerConfig()
         self.policy_vectors, self.env_actions = policies_for(action_space)
@@ -148,6 +209,8 @@ class ActiveInferenceAgent:
         self.last_prior = None if first else self.model.transition(self.belief, actions)
         posterior = self.model.posterior(self.belief, actions,
                                          prepared.expand(samples, *prepared.shape[1:]))
+        if first and self.initial_states is not None:
+            posterior = self._bayes_first_belief(prepared, posterior.std)
         self.last_posterior = posterior
         self.belief = posterior.mean + posterior.std * torch.randn(
             posterior.std.shape, generator=self.generator)
@@ -155,3 +218,13 @@ class ActiveInferenceAgent:
         choice = self.last_plan.action_index
         self.previous_action = self.policy_vectors[choice][None]
         return self.env_actions[choice]
+
+    def _bayes_first_belief(self, prepared: torch.Tensor, std: torch.Tensor) -> Gaussian:
+        """N initial states drawn in proportion to the likelihood of o_0, each widened by the
+        filter's own std (a kernel of the empirical prior)."""
+        states = self.initial_states
+        log_weights = self.model.likelihood(states).log_prob(
+            prepared.expand(len(states), *prepared.shape[1:]))
+        index = torch.multinomial(torch.softmax(log_weights, 0), self.config.samples,
+                                  replacement=True, generator=self.generator)
+        return Gaussian(states[index], std)

@@ -351,11 +351,12 @@ def explain(plan: Plan, labels: list[str]) -> str:
                     f"{risk + ambiguity:>10.2f}")
     rows.append("(distance): the part of the risk from the imagined mean's distance to the "
                 "preferred state; the rest is the imagined spread's")
-    variance = torch.cat([level["observation_variance"].flatten() for level in plan.levels])
-    entropy = torch.cat([level["entropy"].flatten() for level in plan.levels])
-    rows.append(f"predicted-observation variance, mean over branches and steps: "
-                f"{float(variance.mean()):.3g} (ambiguity per step before 1/rho: "
-                f"{float(entropy.mean()):.3f} nats)")
+    steps = len(plan.levels) * plan.levels[0]["observation_variance"].shape[1]
+    variance = leaf_totals(plan, "observation_variance").mean() / steps
+    entropy = leaf_totals(plan, "entropy").mean() / steps
+    rows.append(f"predicted-observation variance, mean over the {len(distances)} policies' "
+                f"{steps} steps: {float(variance):.3g} (ambiguity per step before 1/rho: "
+                f"{float(entropy):.3f} nats)")
     rows.append(
         "root G: "
         + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))
