@@ -413,7 +413,10 @@ def cmd_run(args) -> None:
         print(f"preference from a {len(actions)}-step demonstration: {path}")
     initial_states = None
     if args.first_belief == "bayes":
-        initial_states = agents.initial_states_from_dataset(model, first_belief_data)
+        try:
+            initial_states = agents.initial_states_from_dataset(model, first_belief_data)
+        except ValueError as error:
+            raise CommandError(str(error)) from error
         print(f"first belief: Bayes' rule on o_0 over the {len(initial_states)} initial states "
               f"of {first_belief_data}")
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
@@ -452,6 +455,9 @@ def cmd_run(args) -> None:
                 seen = ("" if np.ndim(observation) > 1 else
                         f", observation {np.round(np.asarray(observation, float), 3)}")
                 print(f"{name} (K={args.K}, D={args.D}, N={args.N}, rho={args.rho}){seen}:")
+                if steps == 0 and agent.effective_starts is not None:
+                    print(f"first belief: {args.N} draws from the initial states, effectively "
+                          f"{agent.effective_starts:.1f} of them")
                 print(planning.explain(agent.last_plan, labels))
                 from viz.plots import policy_bars
 

@@ -285,8 +285,10 @@ def test_run_starts_from_the_bayes_first_belief_over_the_training_starts(tmp_pat
     capsys.readouterr()
     base = ["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1", "--K", "2",
             "--D", "1", "--N", "8", "--max-steps", "2", "--first-belief", "bayes"]
-    assert main(base) == 0
-    assert "over the 4 initial states of" in capsys.readouterr().out
+    assert main([*base, "--explain"]) == 0
+    output = capsys.readouterr().out
+    assert "over the 4 initial states of" in output
+    assert "first belief: 8 draws from the initial states, effectively" in output  # the agent's
     assert json.loads((run / "run-summary.json").read_text())["first_belief"] == "bayes"
 
 

@@ -77,8 +77,8 @@ def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
 
 
 @torch.no_grad()
-def smoothed_initial_states(model, candidates: torch.Tensor, episodes, steps: int = 10,
-                            chunk: int = 16) -> torch.Tensor:
+def smoothed_initial_states(model, candidates: torch.Tensor, episodes,
+                            steps: int = 10) -> torch.Tensor:
     """Each episode's first state as its first ``steps + 1`` observations tell it: the
     candidate (C, S) whose mean rollout under the episode's actions best explains them.
 
@@ -108,10 +108,12 @@ def smoothed_initial_states(model, candidates: torch.Tensor, episodes, steps: in
 
 @torch.no_grad()
 def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 10,
-                                candidates: int = 4000, seed: int = 0) -> torch.Tensor:
+                                candidates: int = 50_000, seed: int = 0) -> torch.Tensor:
     """:func:`smoothed_initial_states` of every episode of a dataset (the model's training
     data), the candidates a seeded draw of ``candidates`` posterior means over it: samples
-    of the initial-state distribution, as the model's latent space holds it."""
+    of the initial-state distribution, as the model's latent space holds it. The filter's
+    samples behind the means come from a generator seeded with ``seed``, so the states do
+    not depend on what the caller drew before."""
     import minari
 
     if model.is_image:
@@ -119,11 +121,16 @@ def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 
                          "step of every episode, which is for vector observations; this model "
                          "reads pixels")
     episodes, pool = [], []
-    for episode in minari.MinariDataset(str(directory)).iterate_episodes():
-        observations = model.prepare_observations(torch.as_tensor(episode.observations))
-        actions = torch.as_tensor(action_vectors(np.asarray(episode.actions), model.action_space))
-        episodes.append((observations, actions))
-        pool.append(posterior_states(model, episode.observations, episode.actions))
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        for episode in minari.MinariDataset(str(directory)).iterate_episodes():
+            observations = model.prepare_observations(torch.as_tensor(episode.observations))
+            actions = torch.as_tensor(action_vectors(np.asarray(episode.actions),
+                                                     model.action_space))
+            episodes.append((observations, actions))
+            pool.append(posterior_states(model, episode.observations, episode.actions))
+    if not episodes:
+        raise ValueError(f"{directory} holds no episodes to take initial states from")
     pool = torch.cat(pool)
     order = torch.randperm(len(pool), generator=torch.Generator().manual_seed(seed))
     return smoothed_initial_states(model, pool[order[:candidates]], episodes, steps)
@@ -196,6 +203,7 @@ class ActiveInferenceAgent:
         self.last_plan: Plan | None = None
         self.last_posterior: Gaussian | None = None  # for loggers: the filter's last step
         self.last_prior: Gaussian | None = None
+        self.effective_starts: float | None = None  # set by a Bayes first belief
 
     @torch.no_grad()
     def act(self, observation):
@@ -225,6 +233,9 @@ class ActiveInferenceAgent:
         states = self.initial_states
         log_weights = self.model.likelihood(states).log_prob(
             prepared.expand(len(states), *prepared.shape[1:]))
-        index = torch.multinomial(torch.softmax(log_weights, 0), self.config.samples,
-                                  replacement=True, generator=self.generator)
+        weights = torch.softmax(log_weights, 0)
+        #: how many initial states the first belief effectively rests on, 1 / sum(w^2)
+        self.effective_starts = float(1 / weights.square().sum())
+        index = torch.multinomial(weights, self.config.samples, replacement=True,
+                                  generator=self.generator)
         return Gaussian(states[index], std)

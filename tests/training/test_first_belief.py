@@ -11,19 +11,24 @@ from training.planner import PlannerConfig
 
 
 class ConstantVelocity:
-    """s = (x, v): x' = x + v, v' = v; o = x + N(0, 0.01^2). Only x is observed."""
+    """s = (x, v): x' = x + v + a, v' = v; o = x + N(0, 0.01^2). Only x is observed."""
 
     def transition(self, state, action):
-        return Gaussian(torch.stack([state[:, 0] + state[:, 1], state[:, 1]], -1),
-                        torch.full_like(state, 0.01))
+        position = state[:, 0] + state[:, 1] + action[:, 0]
+        return Gaussian(torch.stack([position, state[:, 1]], -1), torch.full_like(state, 0.01))
 
     def likelihood(self, state):
         return Gaussian(state[:, :1], torch.full_like(state[:, :1], 0.01))
 
 
 def _episode(position, velocity, steps):
-    observations = torch.tensor([[position + t * velocity] for t in range(steps + 1)])
-    return observations, torch.zeros(steps, 1)
+    """Observations and actions, ``actions[t]`` taken after ``observations[t]``; the pushes
+    differ from step to step, so reading them one step off would miss the velocity."""
+    actions = torch.tensor([[0.03 * (-1) ** t * (t % 3)] for t in range(steps)])
+    observations = [[position]]
+    for t in range(steps):
+        observations.append([observations[-1][0] + velocity + float(actions[t, 0])])
+    return torch.tensor(observations), actions
 
 
 def test_the_smoothed_initial_state_recovers_the_velocity_that_o0_leaves_open():
@@ -66,6 +71,10 @@ def test_the_bayes_first_belief_keeps_the_spread_that_o0_does_not_resolve():
     agent.act(np.array([0.0], np.float32))
     centres = agent.last_posterior.mean
     assert torch.all(centres[:, 0] == 0)  # only states that explain o_0
+    assert 50 < agent.effective_starts <= 60
+    filter_std = agent.model.posterior(*agent.model.initial_state(1),
+                                       torch.zeros(1, 1)).std
+    torch.testing.assert_close(agent.last_posterior.std, filter_std.expand(200, -1))
     assert bool((centres[:, 1:].std(0) > 0.4).all())  # with all their unresolved spread
     agent.act(np.array([0.01], np.float32))  # later steps filter as usual
     filtered = agent.last_posterior.mean

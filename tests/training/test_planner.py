@@ -283,3 +283,21 @@ def test_decoding_a_levels_steps_in_chunks_changes_nothing(monkeypatch):
     for whole, chunked in zip(plans[0].levels, plans[1].levels, strict=True):
         assert torch.allclose(whole["observation_means"], chunked["observation_means"])
         assert whole["observation_means"].shape[:2] == whole["risk"].shape
+
+
+def test_explain_averages_the_observation_spread_over_every_leaf_policys_whole_path():
+    import re
+
+    torch.manual_seed(2)
+    config = PlannerConfig(horizon=3, depth=2, samples=20_000, rho=0.5)
+    plan = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config).plan(
+        torch.zeros(20_000, 1))
+    line = next(row for row in explain(plan, ["up", "down"]).splitlines()
+                if row.startswith("predicted-observation variance"))
+    assert "the 4 policies' 6 steps" in line
+    variance, entropy = (float(x) for x in re.findall(r": (-?[0-9.]+)", line))
+    # every leaf's path: state variance 0.01 t after t steps, plus the observation noise 0.04
+    per_step = 0.04 + 0.01 * torch.arange(1, 7, dtype=torch.float32)
+    assert abs(variance - float(per_step.mean())) < 0.002  # 0.075, not the 0.08 of all branches
+    expected_entropy = float((0.5 * torch.log(2 * math.pi * math.e * per_step)).mean())
+    assert abs(entropy - expected_entropy) < 0.01
