@@ -329,6 +329,35 @@ def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_p
     assert all(0 <= row["in_aisle"] <= 1 and row["collisions"] >= 0 for row in rows)
 
 
+def test_the_ambiguity_script_compares_the_two_variants_first_decisions(tmp_path, capsys):
+    import runpy
+
+    runs = {}
+    for name, env_id in (("random", "testbed/MountainCarRandomVelocity-v1"),
+                         ("zero", "testbed/MountainCar-v1")):
+        data, runs[name] = tmp_path / f"data-{name}", tmp_path / f"run-{name}"
+        assert main(["generate", env_id, "--episodes", "3", "--max-steps", "20", "--out",
+                     str(data)]) == 0
+        assert main(["train", env_id, "--data", str(data), "--out", str(runs[name]),
+                     "--preset", "debug"]) == 0
+    script = runpy.run_path("scripts/ambiguity_ratio.py")
+    out = tmp_path / "ratio.json"
+    argv = ["--random", str(runs["random"]), "--zero", str(runs["zero"]), "--draws", "2",
+            "--K", "3", "--D", "2", "--N", "8", "--out", str(out)]
+    assert script["main"]([*argv, "--first-belief", "bayes"]) == 0
+    result = json.loads(out.read_text())
+    assert result["first_belief"] == "bayes" and len(result["zero"]["variance_per_draw"]) == 2
+    assert result["random"]["variance"] != result["zero"]["variance"]  # two models
+    assert result["variance_ratio"] == pytest.approx(
+        result["random"]["variance"] / result["zero"]["variance"])
+    assert "ratio" in capsys.readouterr().out
+    assert script["main"](argv) == 0
+    assert json.loads(out.read_text())["random"]["variance"] != result["random"]["variance"]
+    with pytest.raises(SystemExit):
+        script["main"](["--random", str(tmp_path), "--zero", str(runs["zero"])])
+    assert "is not a run folder" in capsys.readouterr().err
+
+
 def test_run_acts_with_a_snapshot_and_names_its_files_after_it(tmp_path, capsys):
     data, run = tmp_path / "data", tmp_path / "run"
     assert main(["generate", "testbed/MountainCar-v1", "--episodes", "3", "--max-steps", "20",

@@ -329,6 +329,13 @@ def leaf_totals(plan: Plan, key: str) -> torch.Tensor:
                for level in range(depth))
 
 
+def leaf_path_mean(plan: Plan, key: str) -> float:
+    """A per-step quantity (e.g. ``observation_variance``, ``entropy``) averaged over every
+    leaf policy's whole path of D x K steps, then over the leaves."""
+    steps = len(plan.levels) * plan.levels[0][key].shape[1]
+    return float(leaf_totals(plan, key).mean()) / steps
+
+
 def leaf_summaries(plan: Plan, labels: list[str]) -> list[tuple[str, float, float]]:
     """(policy path such as ``0-1-1``, summed risk, summed ambiguity) of every leaf."""
     depth, count = len(plan.levels), len(labels)
@@ -352,11 +359,9 @@ def explain(plan: Plan, labels: list[str]) -> str:
     rows.append("(distance): the part of the risk from the imagined mean's distance to the "
                 "preferred state; the rest is the imagined spread's")
     steps = len(plan.levels) * plan.levels[0]["observation_variance"].shape[1]
-    variance = leaf_totals(plan, "observation_variance").mean() / steps
-    entropy = leaf_totals(plan, "entropy").mean() / steps
     rows.append(f"predicted-observation variance, mean over the {len(distances)} policies' "
-                f"{steps} steps: {float(variance):.3g} (ambiguity per step before 1/rho: "
-                f"{float(entropy):.3f} nats)")
+                f"{steps} steps: {leaf_path_mean(plan, 'observation_variance'):.3g} "
+                f"(ambiguity per step before 1/rho: {leaf_path_mean(plan, 'entropy'):.3f} nats)")
     rows.append(
         "root G: "
         + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))
