@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import pathlib
 import sys
 import time
@@ -285,6 +286,10 @@ def cmd_train(args) -> None:
                            f"weight >= 0, got {args.overshooting} and {args.overshooting_weight}")
     train_config.overshooting = args.overshooting
     train_config.overshooting_weight = args.overshooting_weight
+    if not (args.clip_grad_norm >= 0 and math.isfinite(args.clip_grad_norm)):
+        raise CommandError(f"--clip-grad-norm is a gradient norm > 0, or 0 for no clipping; "
+                           f"got {args.clip_grad_norm}")
+    train_config.clip_grad_norm = args.clip_grad_norm
     if args.recurrent_size is not None:
         model_config.recurrent_size = args.recurrent_size
     recorder = None
@@ -761,6 +766,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
                      help="cosine: anneal the rate to 0 over --steps, so training ends "
                           "converged rather than wherever the last noisy step left it")
+    sub.add_argument("--clip-grad-norm", type=float, default=0.0, metavar="MAX",
+                     help="rescale each step's gradients to a global norm of at most MAX "
+                          "(beyond the paper; 0, the default: off). metrics.jsonl logs the "
+                          "norm before clipping as grad_norm")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
     sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                      help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")

@@ -124,7 +124,14 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
                  str(tmp_path / "cosine"), "--preset", "debug", "--overshooting", "-3"]) == 2
     assert "--overshooting is a horizon >= 0" in capsys.readouterr().err
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "cosine"), "--preset", "debug", "--clip-grad-norm", "-1"]) == 2
+    assert "--clip-grad-norm is a gradient norm > 0, or 0" in capsys.readouterr().err
     assert not (tmp_path / "cosine").exists()
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "clipped"), "--preset", "debug", "--clip-grad-norm", "5"]) == 0
+    assert json.loads((tmp_path / "clipped" / "config.json").read_text())["train"][
+        "clip_grad_norm"] == 5
 
 
 def test_bench_gives_the_process_its_cores_back():

@@ -59,8 +59,12 @@ class TrainConfig:
     overshooting: int = 0  # open-loop horizon of the multi-step prediction term (0: eq. 8)
     overshooting_weight: float = 1.0
     lr_schedule: str = "constant"  # or "cosine": anneal to 0 over ``steps`` (a converged end)
+    clip_grad_norm: float = 0.0  # rescale gradients whose global norm exceeds this (0: off)
 
     def __post_init__(self):
+        if not (self.clip_grad_norm >= 0 and math.isfinite(self.clip_grad_norm)):
+            raise ValueError(f"clip_grad_norm must be a finite number >= 0 (0: off), got "
+                             f"{self.clip_grad_norm!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
                              f"got {self.lr_schedule!r}")
@@ -326,6 +330,9 @@ def train(
         losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"], options)
         optimiser.zero_grad(set_to_none=True)
         losses["loss"].backward()
+        # the norm before any clipping, for the log; a bound of inf scales by exactly 1
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            model.parameters(), train_config.clip_grad_norm or math.inf)
         optimiser.step()
         step += 1
         window_steps += 1
@@ -339,6 +346,7 @@ def train(
                 **({"overshooting": losses["overshooting"].item()} if "overshooting" in losses
                    else {}),
                 "learning_rate": optimiser.param_groups[0]["lr"],
+                "grad_norm": grad_norm.item(),
                 "sequences_per_second": window_steps * train_config.batch_size / elapsed,
                 "seconds": time.perf_counter() - started,
             }

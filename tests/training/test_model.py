@@ -174,6 +174,38 @@ def test_cosine_schedule_anneals_the_rate_to_zero_over_the_steps(vector_dataset,
         type(train_config)(lr_schedule="linear")
 
 
+def test_gradient_clipping_bounds_what_the_optimiser_sees_and_logs_the_raw_norm(
+        vector_dataset, tmp_path, monkeypatch):
+    import json
+
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps, train_config.log_every = 6, 1
+    seen = []
+    step = torch.optim.Adam.step
+
+    def recording_step(self, *args, **kwargs):
+        grads = [p.grad for group in self.param_groups for p in group["params"]
+                 if p.grad is not None]
+        seen.append(float(torch.linalg.vector_norm(torch.stack(
+            [torch.linalg.vector_norm(g) for g in grads]))))
+        return step(self, *args, **kwargs)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", recording_step)
+    train(vector_dataset, tmp_path / "free", model_config, train_config, cache_root=tmp_path)
+    free = [json.loads(x)["grad_norm"] for x in
+            (tmp_path / "free" / "metrics.jsonl").read_text().splitlines()]
+    assert seen == pytest.approx(free)  # unclipped, the optimiser sees the logged norm
+    bound = min(free) / 2
+    train_config.clip_grad_norm = bound
+    seen.clear()
+    train(vector_dataset, tmp_path / "clipped", model_config, train_config, cache_root=tmp_path)
+    assert max(seen) == pytest.approx(bound, rel=1e-4)
+    raw = json.loads((tmp_path / "clipped" / "metrics.jsonl").read_text().splitlines()[0])
+    assert raw["grad_norm"] == pytest.approx(free[0])  # the norm before clipping
+    with pytest.raises(ValueError, match="clip_grad_norm must be a finite number >= 0"):
+        type(train_config)(clip_grad_norm=-1.0)
+
+
 def test_checkpoints_of_other_shapes_or_runs_are_refused(vector_dataset, image_dataset, tmp_path):
     model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
     train_config.steps = 5
