@@ -369,21 +369,25 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     figure, axis = plt.subplots(figsize=(6, 4), dpi=120)
     rows = summarise(results)
     most_seeds = max((r["seeds"] for r in rows), default=0)
+    labels_at = {}  # labels already at a point: the next is stacked above them
     for agent in sorted({r["agent"] for r in rows}):
         mine = [r for r in rows if r["agent"] == agent]
         budgets = [r["budget"] for r in mine]
         mean = np.array([r[f"{key}_mean"] for r in mine])
         spread = np.array([r[f"{key}_std"] for r in mine])
-        axis.plot(budgets, mean, marker="o", label=agent)
+        (line,) = axis.plot(budgets, mean, marker="o", label=agent)
         low, high = mean - spread, mean + spread
         if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
         axis.fill_between(budgets, low, high, alpha=0.2)
         for row, value in zip(mine, mean, strict=True):  # a partial grid says so
             if row["seeds"] < most_seeds:
+                point = (row["budget"], round(float(value), 2))
+                stacked = labels_at.setdefault(point, 0)
+                labels_at[point] += 1
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
-                              (row["budget"], value), textcoords="offset points", xytext=(5, 4),
-                              fontsize=8)
+                              (row["budget"], value), textcoords="offset points",
+                              xytext=(5, 4 + 10 * stacked), fontsize=8, color=line.get_color())
     axis.set_xscale("log")
     if key == "success":
         axis.set_ylim(-0.05, 1.05)
