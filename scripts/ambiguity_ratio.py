@@ -2,8 +2,9 @@
 observations spread under a model trained on random start velocities than under one trained
 from rest (issue 7's target: at least 10 times the variance, 1.15 nats more entropy a step).
 
-For each model and each draw d, as `testbed run ID --model RUN --from-expert --explain
---reset-option position=X --seed d` would: the preference from the demonstrator, the first
+For each model and each draw d, by the steps `testbed run ID --model RUN --from-expert
+--explain --reset-option position=X --seed d` takes (its draws are its own, so the numbers
+differ from the CLI's by draw noise): the preference from the demonstrator, the first
 belief (the filter's, or Bayes' rule over the training starts with ``--first-belief bayes``),
 one decision with the paper's K=30, D=3, N=100. The figure is the predicted-observation
 variance (and entropy) averaged over the leaf policies' whole paths. Writes the rows as JSON.
