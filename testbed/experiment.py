@@ -10,13 +10,16 @@ Part of the command-line layer: it composes tasks, datasets and training.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import dataclasses
 import json
 import os
 import pathlib
+import signal
 import statistics
 import tempfile
+import threading
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
@@ -229,11 +232,29 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     return _evaluate(env, agent.act, protocol.evaluation_episodes)
 
 
+@contextlib.contextmanager
+def _sigterm_unwinds():
+    """Turn SIGTERM (``kill``, a scheduler stopping the job) into ``SystemExit`` while a cell
+    runs, so its work folder (a racing dataset of 1,000 episodes is ~12 GB) is removed."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # only the main thread may set handlers; a thread's cell relies on its caller
+        return
+
+    def unwind(signum, frame):
+        raise SystemExit(128 + signum)
+
+    previous = signal.signal(signal.SIGTERM, unwind)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
 def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     """Run one cell and store its result atomically; returns the result."""
     started = time.perf_counter()
     if cell.agent in protocol.active_inference:
-        with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:  # off the results tree
+        with _sigterm_unwinds(), tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
             result = run_active_inference(cell, protocol, pathlib.Path(work))
     else:
         result = run_dqn(cell, protocol)

@@ -113,3 +113,34 @@ def test_budgets_select_the_cells_that_run(tmp_path, capsys):
                  "--seeds", "1", "--agents", "dqn-state", "--budgets", "2", "--out",
                  str(out)]) == 0
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
+
+
+def test_a_terminated_cell_removes_its_work_folder_and_writes_no_result(tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    script = """
+import pathlib, sys, time
+from testbed import experiment
+def slow_cell(cell, protocol, work):
+    (work / "data").write_bytes(b"x" * 1000)
+    print(work, flush=True)
+    time.sleep(60)
+experiment.run_active_inference = slow_cell
+cell = experiment.Cell("mountain-car", "active-inference", 1, 0)
+experiment.run_cell(cell, experiment.PROTOCOLS["mountain-car", "smoke"], pathlib.Path(sys.argv[1]))
+"""
+    out = tmp_path / "se"
+    (out / "cells").mkdir(parents=True)
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    process = subprocess.Popen([sys.executable, "-c", script, str(out)], stdout=subprocess.PIPE,
+                               text=True, env={**os.environ, "TMPDIR": str(scratch)})
+    work = process.stdout.readline().strip()
+    assert work.startswith(str(scratch)) and os.path.isdir(work)
+    process.send_signal(signal.SIGTERM)
+    assert process.wait(timeout=30) == 128 + signal.SIGTERM
+    assert not os.path.exists(work) and list(scratch.iterdir()) == []
+    assert list((out / "cells").iterdir()) == []
