@@ -843,8 +843,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--preset", choices=("smoke", "paper"), default="smoke")
     sub.add_argument("--seeds", type=_positive, default=10)
     sub.add_argument("--workers", type=_positive, default=1, help="local processes")
-    sub.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
-                     help="run the cells on Ray (no address: a local instance)")
+    sub.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                     help="run the cells on Ray: a cluster address, or a new local instance "
+                          "when no address is given (results return to this process, which "
+                          "writes them)")
     sub.add_argument("--out", required=True, help="experiment folder (finished cells are kept)")
     sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
     sub.add_argument("--budgets", type=_budgets, metavar="N[,N...]",

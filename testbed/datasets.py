@@ -35,6 +35,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
+from testbed import ray_jobs
 from testbed.faults import FAULT_ENV, fault_point  # noqa: F401  (re-exported for tests)
 
 DATASET_FORMAT_VERSION = 1  # in metadata.json under "testbed"; datasets without it are read as 1
@@ -367,36 +368,6 @@ def prepare(
         raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
 
 
-RAY_HINT = "pip install 'aif-testbed[ray]'  (or: pip install ray)"
-
-
-def _ray_rollouts(address: str, request: GenerationRequest, indices: list[int]):
-    """Run the episodes as Ray tasks; yield (buffer, summary) as each returns to the driver.
-
-    Episodes come back to the driver, which writes them, so cluster nodes need no shared
-    filesystem. ``address`` is ``"local"`` for a fresh local instance, else a cluster address.
-    """
-    try:
-        import ray
-    except ImportError as error:
-        raise DatasetError(f"--ray needs Ray: {RAY_HINT}") from error
-    started_here = not ray.is_initialized()
-    if started_here:
-        env_vars = {k: os.environ[k] for k in ("MUJOCO_GL", "LP_NUM_THREADS", "PYOPENGL_PLATFORM")
-                    if k in os.environ}
-        ray.init(address=None if address == "local" else address, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"env_vars": env_vars})
-    try:
-        remote = ray.remote(num_cpus=1)(rollout_episode)
-        pending = [remote.remote(request, index) for index in indices]
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
-    finally:
-        if started_here:
-            ray.shutdown()
-
-
 def _worker_init() -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
@@ -438,9 +409,13 @@ def generate(
     if ray_address is not None:
         env = _make_env(request)
         spaces = (env.observation_space, env.action_space)
-        for buffer, summary in _ray_rollouts(ray_address, request, todo):
-            write_shard(directory, summary.index, buffer, spaces, request.jpeg)
-            finished(summary)
+        jobs = [(request, index) for index in todo]
+        try:
+            for buffer, summary in ray_jobs.as_completed(ray_address, rollout_episode, jobs):
+                write_shard(directory, summary.index, buffer, spaces, request.jpeg)
+                finished(summary)
+        except ray_jobs.RayUnavailable as error:
+            raise DatasetError(str(error)) from error
     elif workers == 1:
         for index in todo:
             finished(record_episode(request, index, directory))

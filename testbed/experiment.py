@@ -26,6 +26,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 import gymnasium as gym
 import numpy as np
 
+from testbed import ray_jobs
 from testbed.faults import fault_point
 
 TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
@@ -250,17 +251,29 @@ def _sigterm_unwinds():
         signal.signal(signal.SIGTERM, previous)
 
 
-def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
-    """Run one cell and store its result atomically; returns the result."""
+def compute_cell(cell: Cell, protocol: Protocol) -> dict:
+    """Run one cell; returns its result (the cell's fields, its scores, its wall time)."""
     started = time.perf_counter()
     if cell.agent in protocol.active_inference:
         with _sigterm_unwinds(), tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
             result = run_active_inference(cell, protocol, pathlib.Path(work))
     else:
         result = run_dqn(cell, protocol)
-    result = {**dataclasses.asdict(cell), **result,
-              "wall_seconds": round(time.perf_counter() - started, 1)}
-    path = out / "cells" / f"{cell.name}.json"
+    return {**dataclasses.asdict(cell), **result,
+            "wall_seconds": round(time.perf_counter() - started, 1)}
+
+
+def _cell_path(out: pathlib.Path, cell: Cell) -> pathlib.Path:
+    return out / "cells" / f"{cell.name}.json"
+
+
+def _cell_of(result: dict) -> Cell:
+    return Cell(result["task"], result["agent"], result["budget"], result["seed"])
+
+
+def store_cell(result: dict, out: pathlib.Path) -> dict:
+    """Write a cell's result atomically under ``out/cells``; returns it."""
+    path = _cell_path(out, _cell_of(result))
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
     with os.fdopen(handle, "w") as file:
         json.dump(result, file, indent=1)
@@ -269,10 +282,15 @@ def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     return result
 
 
-def _cell_job(cell, protocol, out):  # a top-level function for the process pool and Ray
+def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
+    """Run one cell and store its result atomically; returns the result."""
+    return store_cell(compute_cell(cell, protocol), out)
+
+
+def _cell_job(cell, protocol):  # a top-level function for the process pool and Ray
     import tasks  # noqa: F401  (registers the ids in the worker)
 
-    return run_cell(cell, protocol, pathlib.Path(out))
+    return compute_cell(cell, protocol)
 
 
 def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
@@ -311,37 +329,30 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
                              f"not {manifest['env_id']}; use another --out")
     manifest_path.write_text(json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
-            if not (out / "cells" / f"{c.name}.json").is_file()
+            if not _cell_path(out, c).is_file()
             and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)]
     todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
     # is a whole low-budget column
-    done = sum((out / "cells" / f"{c.name}.json").is_file()
-               for c in cells_for(task, protocol, seeds))
+    done = sum(_cell_path(out, c).is_file() for c in cells_for(task, protocol, seeds))
     progress(f"{len(todo)} cells to run, {done} already done in {out / 'cells'}")
-    if ray_address is not None:
-        import ray
-
-        ray.init(address=ray_address or None, ignore_reinit_error=True,
-                 include_dashboard=False, log_to_driver=False)
-        job = ray.remote(_cell_job)
-        pending = {job.remote(c, protocol, str(out)): c for c in todo}
-        while pending:
-            done, _ = ray.wait(list(pending), num_returns=1)
-            result = ray.get(done[0])
-            progress(f"done {pending.pop(done[0]).name}: success {result['success_rate']:.2f}")
-            report(out, task)
+    if ray_address is not None:  # results come back here, so nodes share no filesystem
+        finished = ray_jobs.as_completed(ray_address, _cell_job, [(c, protocol) for c in todo])
     elif workers > 1:
-        with ProcessPoolExecutor(workers) as pool:
-            futures = {pool.submit(_cell_job, c, protocol, str(out)): c for c in todo}
-            for future in as_completed(futures):
-                result = future.result()
-                progress(f"done {futures[future].name}: success {result['success_rate']:.2f}")
-                report(out, task)
+        pool = ProcessPoolExecutor(workers)
+        finished = (f.result() for f in as_completed(
+            [pool.submit(_cell_job, c, protocol) for c in todo]))
     else:
-        for cell in todo:
-            result = _cell_job(cell, protocol, str(out))
-            progress(f"done {cell.name}: success {result['success_rate']:.2f}")
+        finished = (_cell_job(c, protocol) for c in todo)
+    try:
+        for result in finished:
+            store_cell(result, out)
+            progress(f"done {_cell_of(result).name}: success {result['success_rate']:.2f}")
             report(out, task)
+    except ray_jobs.RayUnavailable as error:
+        raise ValueError(str(error)) from error
+    finally:
+        if workers > 1 and ray_address is None:
+            pool.shutdown(cancel_futures=True)
     return report(out, task)
 
 

@@ -115,6 +115,26 @@ def test_budgets_select_the_cells_that_run(tmp_path, capsys):
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
 
 
+def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
+                                                                               monkeypatch):
+    pytest.importorskip("ray")
+    from testbed import experiment
+
+    argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--agents", "dqn-state,active-inference", "--budgets", "1"]
+    assert main([*argv, "--out", str(tmp_path / "local")]) == 0
+    stored = []
+    store = experiment.store_cell
+    monkeypatch.setattr(experiment, "store_cell", lambda r, out: stored.append(r) or store(r, out))
+    assert main([*argv, "--ray", "--out", str(tmp_path / "ray")]) == 0
+    assert sorted(r["agent"] for r in stored) == ["active-inference", "dqn-state"]  # by the driver
+    for name in ("dqn-state-1ep-seed0.json", "active-inference-1ep-seed0.json"):
+        local, ray = (json.loads((tmp_path / where / "cells" / name).read_text())
+                      for where in ("local", "ray"))
+        local.pop("wall_seconds"), ray.pop("wall_seconds")
+        assert ray == local
+
+
 def test_a_terminated_cell_removes_its_work_folder_and_writes_no_result(tmp_path):
     import os
     import signal
