@@ -3,6 +3,7 @@
 import csv
 import json
 
+import numpy as np
 import pytest
 
 from testbed.cli import main
@@ -31,6 +32,19 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     after = json.loads(aif.read_text())
     assert {k: v for k, v in after.items() if k != "wall_seconds"} == \
         {k: v for k, v in before.items() if k != "wall_seconds"}
+
+
+def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path):
+    out = tmp_path / "racing"
+    assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
+                 "--seeds", "1", "--out", str(out)]) == 0
+    cells = {p.stem: json.loads(p.read_text()) for p in (out / "cells").glob("*.json")}
+    assert sorted(cells) == ["active-inference-1ep-seed0", "dqn-cnn-1ep-seed0"]
+    assert cells["dqn-cnn-1ep-seed0"]["train_steps"] == 20  # one 20-step episode, then stopped
+    assert all(c["mean_steps"] == 20 and np.isfinite(c["mean_return"]) for c in cells.values())
+    manifest = json.loads((out / "experiment.json").read_text())
+    assert manifest["env_id"] == "testbed/RacingDiscrete-v0"
+    assert (out / "figure.png").stat().st_size > 1000
 
 
 def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
