@@ -35,7 +35,7 @@ import gymnasium as gym
 import h5py
 import numpy as np
 
-from testbed import ray_jobs
+from testbed import atomic, ray_jobs
 from testbed.faults import FAULT_ENV, fault_point  # noqa: F401  (re-exported for tests)
 
 DATASET_FORMAT_VERSION = 1  # in metadata.json under "testbed"; datasets without it are read as 1
@@ -215,19 +215,6 @@ def _shard_dir(directory: pathlib.Path, index: int) -> pathlib.Path:
 
 
 # ----- the driver -------------------------------------------------------------------------------
-def _atomic_write_text(path: pathlib.Path, text: str) -> None:
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "w") as file:
-            file.write(text)
-            file.flush()
-            os.fsync(file.fileno())
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
-
-
 def _shard_steps(shard: pathlib.Path) -> int:
     return int(json.loads((shard / "metadata.json").read_text())["total_steps"])
 
@@ -257,11 +244,7 @@ class DatasetWriter:
         return self.published - start
 
     def _write_index(self) -> None:
-        handle, temporary = tempfile.mkstemp(
-            dir=self.directory, prefix=".main_data.", suffix=".hdf5"
-        )
-        os.close(handle)
-        try:
+        with atomic.replacing(self.directory / "main_data.hdf5", suffix=".hdf5") as temporary:
             with h5py.File(temporary, "w", track_order=True) as index:
                 for episode in range(self.published):
                     relative = _shard_dir(self.directory, episode).relative_to(self.directory)
@@ -269,16 +252,12 @@ class DatasetWriter:
                         f"{relative.as_posix()}/main_data.hdf5", "/episode_0"
                     )
             fault_point("index-write")
-            os.replace(temporary, self.directory / "main_data.hdf5")
-        finally:
-            if os.path.exists(temporary):
-                os.unlink(temporary)
 
     def _write_metadata(self) -> None:
         metadata = dict(self.base_metadata, total_episodes=self.published, total_steps=self.steps)
         text = json.dumps(metadata, default=str)
         fault_point("metadata-write")
-        _atomic_write_text(self.directory / "metadata.json", text)
+        atomic.write_text(self.directory / "metadata.json", text)
 
 
 def _base_metadata(request: GenerationRequest) -> dict:
@@ -363,7 +342,7 @@ def prepare(
         shutil.rmtree(directory / "staging", ignore_errors=True)
         (directory / "staging").mkdir()
         if not record.is_file():
-            _atomic_write_text(record, json.dumps(request.to_json(), indent=1))
+            atomic.write_text(record, json.dumps(request.to_json(), indent=1))
     except OSError as error:
         raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
 

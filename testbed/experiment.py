@@ -13,8 +13,8 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import io
 import json
-import os
 import pathlib
 import signal
 import statistics
@@ -26,7 +26,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 import gymnasium as gym
 import numpy as np
 
-from testbed import ray_jobs
+from testbed import atomic, ray_jobs
 from testbed.faults import fault_point
 
 TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
@@ -274,10 +274,7 @@ def _cell_of(result: dict) -> Cell:
 def store_cell(result: dict, out: pathlib.Path) -> dict:
     """Write a cell's result atomically under ``out/cells``; returns it."""
     path = _cell_path(out, _cell_of(result))
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(handle, "w") as file:
-        json.dump(result, file, indent=1)
-    os.replace(temporary, path)
+    atomic.write_text(path, json.dumps(result, indent=1))
     fault_point("experiment-cell")
     return result
 
@@ -327,7 +324,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
             raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
                              f"experiment on {previous.get('env_id', 'an older env version')}, "
                              f"not {manifest['env_id']}; use another --out")
-    manifest_path.write_text(json.dumps(manifest, indent=1))
+    atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
             if not _cell_path(out, c).is_file()
             and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)]
@@ -383,11 +380,13 @@ def summarise(results: list[dict]) -> list[dict]:
 
 def write_tables(results: list[dict], out: pathlib.Path) -> None:
     rows = summarise(results)
-    with open(out / "results.csv", "w", newline="") as file:
-        writer = csv.DictWriter(file, fieldnames=list(rows[0]) if rows else ["agent"])
-        writer.writeheader()
-        writer.writerows(rows)
-    (out / "results.json").write_text(json.dumps({"summary": rows, "cells": results}, indent=1))
+    table = io.StringIO()
+    writer = csv.DictWriter(table, fieldnames=list(rows[0]) if rows else ["agent"])
+    writer.writeheader()
+    writer.writerows(rows)
+    atomic.write_text(out / "results.csv", table.getvalue())
+    atomic.write_text(out / "results.json",
+                      json.dumps({"summary": rows, "cells": results}, indent=1))
 
 
 def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
@@ -429,8 +428,6 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
                    "unless marked", fontsize=10)
     axis.legend()
     figure.tight_layout()
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".png")
-    os.close(handle)
-    figure.savefig(temporary)
+    with atomic.replacing(path, suffix=".png") as temporary:
+        figure.savefig(temporary)
     plt.close(figure)
-    os.replace(temporary, path)
