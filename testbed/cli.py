@@ -570,7 +570,7 @@ def cmd_experiment(args) -> None:
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
                        budgets=args.budgets)
-    except ValueError as error:
+    except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
     print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")

@@ -21,6 +21,7 @@ import statistics
 import tempfile
 import threading
 import time
+import traceback
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import gymnasium as gym
@@ -275,6 +276,7 @@ def store_cell(result: dict, out: pathlib.Path) -> dict:
     """Write a cell's result atomically under ``out/cells``; returns it."""
     path = _cell_path(out, _cell_of(result))
     atomic.write_text(path, json.dumps(result, indent=1))
+    (out / "failures" / f"{path.stem}.txt").unlink(missing_ok=True)  # an earlier try's
     fault_point("experiment-cell")
     return result
 
@@ -284,10 +286,19 @@ def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     return store_cell(compute_cell(cell, protocol), out)
 
 
+class CellsFailed(RuntimeError):
+    """Some cells raised; the others were stored. Each traceback is in ``OUT/failures``."""
+
+
 def _cell_job(cell, protocol):  # a top-level function for the process pool and Ray
+    """The cell's result, or ``{"failed": traceback}``: one failing cell must not take down
+    the cells running beside it on the pool or the cluster."""
     import tasks  # noqa: F401  (registers the ids in the worker)
 
-    return compute_cell(cell, protocol)
+    try:
+        return compute_cell(cell, protocol)
+    except Exception:
+        return {**dataclasses.asdict(cell), "failed": traceback.format_exc()}
 
 
 def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
@@ -340,17 +351,30 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
             [pool.submit(_cell_job, c, protocol) for c in todo]))
     else:
         finished = (_cell_job(c, protocol) for c in todo)
+    failures = []
     try:
         for result in finished:
+            name = _cell_of(result).name
+            if "failed" in result:
+                failures.append(name)
+                (out / "failures").mkdir(exist_ok=True)
+                atomic.write_text(out / "failures" / f"{name}.txt", result["failed"])
+                progress(f"FAILED {name}: {result['failed'].strip().splitlines()[-1]}")
+                continue
             store_cell(result, out)
-            progress(f"done {_cell_of(result).name}: success {result['success_rate']:.2f}")
+            progress(f"done {name}: success {result['success_rate']:.2f}")
             report(out, task)
     except ray_jobs.RayUnavailable as error:
         raise ValueError(str(error)) from error
     finally:
         if workers > 1 and ray_address is None:
             pool.shutdown(cancel_futures=True)
-    return report(out, task)
+    results = report(out, task)
+    if failures:
+        raise CellsFailed(f"{len(failures)} of {len(todo)} cells failed ({', '.join(failures)}); "
+                          f"the others are stored. Tracebacks: {out / 'failures'}; rerun the "
+                          f"same command to retry only the missing cells")
+    return results
 
 
 def report(out: pathlib.Path, task: str) -> list[dict]:

@@ -149,6 +149,33 @@ def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp
         assert ray == local
 
 
+def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypatch, capsys):
+    from testbed import experiment
+
+    run_dqn = experiment.run_dqn
+
+    def broken_for_seed_0(cell, protocol):
+        if cell.seed == 0:
+            raise RuntimeError("replay buffer exploded")
+        return run_dqn(cell, protocol)
+
+    monkeypatch.setattr(experiment, "run_dqn", broken_for_seed_0)
+    out = tmp_path / "se"
+    argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out)]
+    assert main([*argv, "--workers", "2"]) == 2  # the pool's workers are forked: patched too
+    captured = capsys.readouterr()
+    assert "FAILED dqn-state-1ep-seed0: RuntimeError: replay buffer exploded" in captured.out
+    assert "1 of 2 cells failed (dqn-state-1ep-seed0); the others are stored" in captured.err
+    assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-1ep-seed1.json"]
+    failure = out / "failures" / "dqn-state-1ep-seed0.txt"
+    assert "Traceback" in failure.read_text() and "broken_for_seed_0" in failure.read_text()
+    monkeypatch.setattr(experiment, "run_dqn", run_dqn)
+    assert main(argv) == 0
+    assert "1 cells to run" in capsys.readouterr().out
+    assert not failure.exists()  # the retry succeeded
+
+
 def test_a_terminated_cell_removes_its_work_folder_and_writes_no_result(tmp_path):
     import os
     import signal
