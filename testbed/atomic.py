@@ -10,6 +10,15 @@ import tempfile
 from collections.abc import Iterator
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _umask()  # read once, at import: os.umask cannot be read without setting it
+
+
 @contextlib.contextmanager
 def replacing(path, suffix: str = "") -> Iterator[str]:
     """Yield a temporary file name beside ``path`` to write to; it replaces ``path`` when the
@@ -18,6 +27,7 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
     path = pathlib.Path(path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
     os.close(handle)
+    os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide results from others
     try:
         yield temporary
         os.replace(temporary, path)
@@ -27,7 +37,7 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
 
 
 def write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically, flushed to the disk before the rename."""
+    """Write ``text`` to ``path`` atomically, its bytes synced to the disk before the rename."""
     with replacing(path) as temporary, open(temporary, "w", newline="") as file:
         file.write(text)
         file.flush()

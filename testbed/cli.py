@@ -569,7 +569,8 @@ def cmd_experiment(args) -> None:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
-                       budgets=args.budgets)
+                       budgets=args.budgets,
+                       progress=lambda line: print(line, flush=True))  # a log shows each cell
     except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)

@@ -18,6 +18,7 @@ complete shards (reused by ``--resume``) and staging folders (deleted by it).
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import errno
 import json
@@ -390,9 +391,11 @@ def generate(
         spaces = (env.observation_space, env.action_space)
         jobs = [(request, index) for index in todo]
         try:
-            for buffer, summary in ray_jobs.as_completed(ray_address, rollout_episode, jobs):
-                write_shard(directory, summary.index, buffer, spaces, request.jpeg)
-                finished(summary)
+            with contextlib.closing(
+                    ray_jobs.as_completed(ray_address, rollout_episode, jobs)) as returned:
+                for buffer, summary in returned:
+                    write_shard(directory, summary.index, buffer, spaces, request.jpeg)
+                    finished(summary)
         except ray_jobs.RayUnavailable as error:
             raise DatasetError(str(error)) from error
     elif workers == 1:

@@ -15,13 +15,16 @@ import csv
 import dataclasses
 import io
 import json
+import os
 import pathlib
 import signal
 import statistics
+import sys
 import tempfile
 import threading
 import time
 import traceback
+from collections.abc import Iterator
 from concurrent.futures import ProcessPoolExecutor, as_completed
 
 import gymnasium as gym
@@ -243,6 +246,7 @@ def _sigterm_unwinds():
         return
 
     def unwind(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)  # a second one must not cut the cleanup
         raise SystemExit(128 + signum)
 
     previous = signal.signal(signal.SIGTERM, unwind)
@@ -255,11 +259,12 @@ def _sigterm_unwinds():
 def compute_cell(cell: Cell, protocol: Protocol) -> dict:
     """Run one cell; returns its result (the cell's fields, its scores, its wall time)."""
     started = time.perf_counter()
-    if cell.agent in protocol.active_inference:
-        with _sigterm_unwinds(), tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
-            result = run_active_inference(cell, protocol, pathlib.Path(work))
-    else:
-        result = run_dqn(cell, protocol)
+    with _sigterm_unwinds():
+        if cell.agent in protocol.active_inference:
+            with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
+                result = run_active_inference(cell, protocol, pathlib.Path(work))
+        else:
+            result = run_dqn(cell, protocol)
     return {**dataclasses.asdict(cell), **result,
             "wall_seconds": round(time.perf_counter() - started, 1)}
 
@@ -298,7 +303,66 @@ def _cell_job(cell, protocol):  # a top-level function for the process pool and 
     try:
         return compute_cell(cell, protocol)
     except Exception:
-        return {**dataclasses.asdict(cell), "failed": traceback.format_exc()}
+        return _failed(cell, traceback.format_exc())
+
+
+def _failed(cell: Cell, reason: str) -> dict:
+    return {**dataclasses.asdict(cell), "failed": reason}
+
+
+def _worker_cell_job(cell, protocol):
+    """:func:`_cell_job` in a pool or Ray worker, which exits once SIGTERM has unwound its
+    cell (a pool worker would otherwise report the exit and go on to the next cell)."""
+    try:
+        return _cell_job(cell, protocol)
+    except SystemExit as stop:
+        os._exit(stop.code if isinstance(stop.code, int) else 1)
+
+
+@contextlib.contextmanager
+def _pool_results(todo: list[Cell], protocol: Protocol, workers: int) -> Iterator[Iterator[dict]]:
+    """The cells' results from a local process pool, as they finish. If the caller stops
+    early (SIGTERM, an error), the workers are terminated, each unwinding its own cell."""
+    sys.stdout.flush()  # forked workers would write a copy of what is still buffered
+    sys.stderr.flush()
+    pool = ProcessPoolExecutor(workers)
+    futures = {pool.submit(_worker_cell_job, c, protocol): c for c in todo}
+
+    def results():
+        for future in as_completed(futures):
+            try:
+                yield future.result()
+            except Exception:  # a worker that died (OOM killer, a crash) breaks the pool
+                yield _failed(futures[future], traceback.format_exc())
+
+    try:
+        yield results()
+    except BaseException:
+        processes = list((pool._processes or {}).values())  # shutdown() forgets them
+        pool.shutdown(wait=False, cancel_futures=True)
+        for process in processes:
+            process.terminate()
+        for process in processes:
+            process.join(timeout=60)
+        raise
+    pool.shutdown()
+
+
+@contextlib.contextmanager
+def _results(todo: list[Cell], protocol: Protocol, workers: int,
+             ray_address: str | None) -> Iterator[Iterator[dict]]:
+    """Every cell's result (or failure), from Ray, a process pool or this process."""
+    if ray_address is not None:  # results come back here, so nodes share no filesystem
+        jobs = [(c, protocol) for c in todo]
+        with contextlib.closing(ray_jobs.as_completed(
+                ray_address, _worker_cell_job, jobs,
+                on_error=lambda job, error: _failed(job[0], repr(error)))) as results:
+            yield results
+    elif workers > 1:
+        with _pool_results(todo, protocol, workers) as results:
+            yield results
+    else:
+        yield (_cell_job(c, protocol) for c in todo)
 
 
 def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
@@ -343,32 +407,22 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     # is a whole low-budget column
     done = sum(_cell_path(out, c).is_file() for c in cells_for(task, protocol, seeds))
     progress(f"{len(todo)} cells to run, {done} already done in {out / 'cells'}")
-    if ray_address is not None:  # results come back here, so nodes share no filesystem
-        finished = ray_jobs.as_completed(ray_address, _cell_job, [(c, protocol) for c in todo])
-    elif workers > 1:
-        pool = ProcessPoolExecutor(workers)
-        finished = (f.result() for f in as_completed(
-            [pool.submit(_cell_job, c, protocol) for c in todo]))
-    else:
-        finished = (_cell_job(c, protocol) for c in todo)
     failures = []
     try:
-        for result in finished:
-            name = _cell_of(result).name
-            if "failed" in result:
-                failures.append(name)
-                (out / "failures").mkdir(exist_ok=True)
-                atomic.write_text(out / "failures" / f"{name}.txt", result["failed"])
-                progress(f"FAILED {name}: {result['failed'].strip().splitlines()[-1]}")
-                continue
-            store_cell(result, out)
-            progress(f"done {name}: success {result['success_rate']:.2f}")
-            report(out, task)
+        with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address) as finished:
+            for result in finished:
+                name = _cell_of(result).name
+                if "failed" in result:
+                    failures.append(name)
+                    (out / "failures").mkdir(exist_ok=True)
+                    atomic.write_text(out / "failures" / f"{name}.txt", result["failed"])
+                    progress(f"FAILED {name}: {result['failed'].strip().splitlines()[-1]}")
+                    continue
+                store_cell(result, out)
+                progress(f"done {name}: success {result['success_rate']:.2f}")
+                report(out, task)
     except ray_jobs.RayUnavailable as error:
         raise ValueError(str(error)) from error
-    finally:
-        if workers > 1 and ray_address is None:
-            pool.shutdown(cancel_futures=True)
     results = report(out, task)
     if failures:
         raise CellsFailed(f"{len(failures)} of {len(todo)} cells failed ({', '.join(failures)}); "

@@ -9,9 +9,10 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Iterable, Iterator
+from typing import Any
 
 RAY_HINT = "pip install 'aif-testbed[ray]'  (or: pip install ray)"
-#: what the workers must see as the driver does: the GL backend chosen for rendering
+#: what the workers must see as the driver does: the GL backend and the thread counts
 FORWARDED_ENV = ("MUJOCO_GL", "LP_NUM_THREADS", "PYOPENGL_PLATFORM", "OMP_NUM_THREADS")
 
 
@@ -19,9 +20,12 @@ class RayUnavailable(RuntimeError):
     """``--ray`` was asked for and Ray is not installed."""
 
 
-def as_completed(address: str, function: Callable, jobs: Iterable[tuple]) -> Iterator:
+def as_completed(address: str, function: Callable, jobs: Iterable[tuple],
+                 on_error: Callable[[tuple, Exception], Any] | None = None) -> Iterator:
     """Run ``function(*job)`` for every job as a one-CPU Ray task; yield each result as it
-    returns. A Ray instance started here is shut down at the end."""
+    returns. A task that fails (an exception, its worker killed) raises here, or yields
+    ``on_error(job, error)`` so the other tasks go on. A Ray instance started here is shut
+    down when the generator ends or is closed."""
     try:
         import ray
     except ImportError as error:
@@ -33,10 +37,17 @@ def as_completed(address: str, function: Callable, jobs: Iterable[tuple]) -> Ite
                  log_to_driver=False, runtime_env={"env_vars": env_vars})
     try:
         remote = ray.remote(num_cpus=1)(function)
-        pending = [remote.remote(*job) for job in jobs]
+        pending = {remote.remote(*job): job for job in jobs}
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            yield ray.get(done[0])
+            (done,), _ = ray.wait(list(pending), num_returns=1)
+            job = pending.pop(done)
+            try:
+                result = ray.get(done)
+            except ray.exceptions.RayError as error:
+                if on_error is None:
+                    raise
+                result = on_error(job, error)
+            yield result
     finally:
         if started_here:
             ray.shutdown()

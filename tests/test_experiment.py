@@ -176,32 +176,59 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
     assert not failure.exists()  # the retry succeeded
 
 
-def test_a_terminated_cell_removes_its_work_folder_and_writes_no_result(tmp_path):
+@pytest.mark.parametrize("workers, whom", [(1, "driver"), (2, "driver"), (2, "group")])
+def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
+        tmp_path, workers, whom):
+    """SIGTERM to the driver alone (``kill PID``) or to its process group (a scheduler)."""
+    import contextlib
     import os
+    import pathlib
     import signal
     import subprocess
     import sys
+    import time
 
     script = """
-import pathlib, sys, time
+import os, pathlib, sys, time
 from testbed import experiment
 def slow_cell(cell, protocol, work):
     (work / "data").write_bytes(b"x" * 1000)
-    print(work, flush=True)
-    time.sleep(60)
-experiment.run_active_inference = slow_cell
-cell = experiment.Cell("mountain-car", "active-inference", 1, 0)
-experiment.run_cell(cell, experiment.PROTOCOLS["mountain-car", "smoke"], pathlib.Path(sys.argv[1]))
+    os.write(1, f"{os.getpid()} {work}\\n".encode())  # one write: the workers share the pipe
+    time.sleep(120)
+experiment.run_active_inference = slow_cell  # forked pool workers inherit it
+experiment.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2]),
+               agents=["active-inference"], budgets=[1])
 """
     out = tmp_path / "se"
-    (out / "cells").mkdir(parents=True)
     scratch = tmp_path / "tmp"
     scratch.mkdir()
-    process = subprocess.Popen([sys.executable, "-c", script, str(out)], stdout=subprocess.PIPE,
-                               text=True, env={**os.environ, "TMPDIR": str(scratch)})
-    work = process.stdout.readline().strip()
-    assert work.startswith(str(scratch)) and os.path.isdir(work)
-    process.send_signal(signal.SIGTERM)
-    assert process.wait(timeout=30) == 128 + signal.SIGTERM
-    assert not os.path.exists(work) and list(scratch.iterdir()) == []
+    errors = open(tmp_path / "stderr", "w")
+    process = subprocess.Popen([sys.executable, "-c", script, str(out), str(workers)],
+                               stdout=subprocess.PIPE, stderr=errors, text=True,
+                               start_new_session=True, env={**os.environ, "TMPDIR": str(scratch)})
+    def alive(pid):
+        try:
+            return "State:\tZ" not in pathlib.Path(f"/proc/{pid}/status").read_text()
+        except FileNotFoundError:
+            return False
+
+    try:
+        process.stdout.readline()  # "2 cells to run, ..."
+        running = [process.stdout.readline().split() for _ in range(workers)]
+        assert all(len(r) == 2 for r in running), (running, (tmp_path / "stderr").read_text())
+        pids, works = [int(pid) for pid, _ in running], [work for _, work in running]
+        assert all(os.path.isdir(work) and work.startswith(str(scratch)) for work in works)
+        if whom == "group":
+            os.killpg(process.pid, signal.SIGTERM)
+        else:
+            process.send_signal(signal.SIGTERM)
+        assert process.wait(timeout=60) == 128 + signal.SIGTERM
+        deadline = time.monotonic() + 30
+        while any(map(alive, pids)) and time.monotonic() < deadline:
+            time.sleep(0.2)
+        assert not any(map(alive, pids))
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # whatever a failure left running
+            os.killpg(process.pid, signal.SIGKILL)
+    assert list(scratch.iterdir()) == []  # every work folder removed
     assert list((out / "cells").iterdir()) == []

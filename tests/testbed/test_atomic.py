@@ -1,0 +1,25 @@
+"""Atomic writes: whole or nothing, and readable as a plain write would be."""
+
+import os
+
+import pytest
+
+from testbed import atomic
+
+
+def test_a_written_file_has_the_permissions_a_plain_write_would_give(tmp_path):
+    plain, replaced = tmp_path / "plain.txt", tmp_path / "atomic.txt"
+    plain.write_text("x")
+    atomic.write_text(replaced, "x")
+    assert oct(replaced.stat().st_mode & 0o777) == oct(plain.stat().st_mode & 0o777)
+
+
+def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
+    path = tmp_path / "results.json"
+    atomic.write_text(path, "old")
+    with pytest.raises(RuntimeError), atomic.replacing(path) as temporary:
+        with open(temporary, "w") as file:
+            file.write("half")
+        raise RuntimeError("killed midway")
+    assert path.read_text() == "old"
+    assert os.listdir(tmp_path) == ["results.json"]
