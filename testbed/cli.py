@@ -565,6 +565,20 @@ def cmd_experiment(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import experiment
 
+    if args.report:
+        out = pathlib.Path(args.out)
+        if not (out / "cells").is_dir():
+            raise CommandError(f"{out} holds no experiment (no cells folder); run it first "
+                               f"without --report")
+        manifest = json.loads((out / "experiment.json").read_text())
+        if (manifest["task"], manifest["preset"]) != (args.task, args.preset):
+            raise CommandError(f"{out} holds a {manifest['task']} {manifest['preset']} "
+                               f"experiment: use --task {manifest['task']} --preset "
+                               f"{manifest['preset']}")
+        results = experiment.report(out, args.task)
+        print(experiment.markdown_table(results))
+        print(experiment.grid_progress(args.task, args.preset, args.seeds, results))
+        return
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
                        ray_address=args.ray,
@@ -852,6 +866,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
     sub.add_argument("--budgets", type=_budgets, metavar="N[,N...]",
                      help="run only these budgets (episodes), e.g. 100")
+    sub.add_argument("--report", action="store_true",
+                     help="run nothing: rebuild the tables and figure from the finished cells "
+                          "and print every cell's success as a markdown table")
     sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",

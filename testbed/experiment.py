@@ -431,6 +431,16 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     return results
 
 
+def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> str:
+    """How much of the grid the finished cells are: ``69 of 160 cells (4 arms x 4 budgets x
+    10 seeds)``."""
+    protocol = PROTOCOLS[task, preset]
+    grid = {c.name for c in cells_for(task, protocol, seeds)}
+    done = sum(_cell_of(r).name in grid for r in results)
+    return (f"{done} of {len(grid)} cells ({len(protocol.agents)} arms x "
+            f"{len(protocol.budgets)} budgets x {seeds} seeds)")
+
+
 def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one)."""
     results = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
@@ -456,6 +466,34 @@ def summarise(results: list[dict]) -> list[dict]:
     return rows
 
 
+def _seed_ranges(seeds: list[int]) -> str:
+    """``0 to 4, 7`` for [0, 1, 2, 3, 4, 7]."""
+    runs: list[list[int]] = []
+    for seed in sorted(seeds):
+        if runs and seed == runs[-1][-1] + 1:
+            runs[-1].append(seed)
+        else:
+            runs.append([seed])
+    return ", ".join(str(r[0]) if len(r) == 1 else f"{r[0]} to {r[-1]}" for r in runs)
+
+
+def markdown_table(results: list[dict]) -> str:
+    """Every (agent, budget) that has cells: the seeds run, each seed's success rate, the
+    means (the table of ``results/README.md``)."""
+    groups: dict[tuple, dict[int, dict]] = {}
+    for result in results:
+        groups.setdefault((result["budget"], result["agent"]), {})[result["seed"]] = result
+    lines = ["| agent | budget (episodes) | seeds run | success rate per seed | mean success "
+             "| mean return |", "| --- | ---: | --- | --- | ---: | ---: |"]
+    for (budget, agent), by_seed in sorted(groups.items()):
+        cells = [by_seed[seed] for seed in sorted(by_seed)]
+        per_seed = " ".join(f"{c['success_rate']:.2f}" for c in cells)
+        lines.append(f"| {agent} | {budget:,} | {_seed_ranges(list(by_seed))} | {per_seed} | "
+                     f"{statistics.mean(c['success_rate'] for c in cells):.3f} | "
+                     f"{statistics.mean(c['mean_return'] for c in cells):.1f} |")
+    return "\n".join(lines)
+
+
 def write_tables(results: list[dict], out: pathlib.Path) -> None:
     rows = summarise(results)
     table = io.StringIO()
@@ -465,6 +503,7 @@ def write_tables(results: list[dict], out: pathlib.Path) -> None:
     atomic.write_text(out / "results.csv", table.getvalue())
     atomic.write_text(out / "results.json",
                       json.dumps({"summary": rows, "cells": results}, indent=1))
+    atomic.write_text(out / "results.md", markdown_table(results) + "\n")
 
 
 def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:

@@ -149,6 +149,29 @@ def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp
         assert ray == local
 
 
+def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_path, capsys):
+    from testbed.experiment import _seed_ranges
+
+    assert _seed_ranges([7, 0, 1, 2, 9, 10]) == "0 to 2, 7, 9 to 10"
+    out = tmp_path / "se"
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--out", str(out)]
+    assert main([*base, "--report"]) == 2
+    assert "holds no experiment" in capsys.readouterr().err
+    assert main([*base, "--seeds", "1", "--agents", "dqn-state", "--budgets", "2"]) == 0
+    cell = json.loads((out / "cells" / "dqn-state-2ep-seed0.json").read_text())
+    (out / "results.md").unlink()
+    capsys.readouterr()
+    assert main([*base, "--seeds", "3", "--report"]) == 0
+    printed = capsys.readouterr().out
+    row = f"| dqn-state | 2 | 0 | {cell['success_rate']:.2f} | {cell['success_rate']:.3f} |"
+    assert row in printed and "1 of 24 cells (4 arms x 2 budgets x 3 seeds)" in printed
+    assert row in (out / "results.md").read_text()  # rebuilt, and no cell was run
+    assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
+    assert main([*base[:-3], "paper", "--out", str(out), "--report"]) == 2
+    assert "use --task mountain-car --preset smoke" in capsys.readouterr().err
+
+
 def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypatch, capsys):
     from testbed import experiment
 
