@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import csv
 import dataclasses
+import functools
 import io
 import json
 import os
@@ -256,6 +257,41 @@ def _sigterm_unwinds():
         signal.signal(signal.SIGTERM, previous)
 
 
+SOURCE_FOLDERS = ("testbed", "tasks", "training", "viz", "assets", "pyproject.toml")
+
+
+@functools.cache
+def provenance() -> dict:
+    """What produced a cell: package versions, the source commit (when run from a git
+    checkout, and whether it had uncommitted changes) and the machine."""
+    import platform
+    import subprocess
+
+    import mujoco
+    import torch
+
+    import testbed
+
+    versions = {"aif_testbed": testbed.__version__, "mujoco": mujoco.__version__,
+                "torch": torch.__version__, "gymnasium": gym.__version__,
+                "python": platform.python_version()}
+    with contextlib.suppress(ImportError):
+        import stable_baselines3
+
+        versions["stable_baselines3"] = stable_baselines3.__version__
+    source = pathlib.Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"],
+                                capture_output=True, text=True, check=True).stdout.strip()
+        dirty = bool(subprocess.run(  # in the code only: results change as cells finish
+            ["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no", "--",
+             *SOURCE_FOLDERS], capture_output=True, text=True, check=True).stdout.strip())
+    except (OSError, subprocess.CalledProcessError):
+        commit, dirty = None, None  # an installed package, not a checkout
+    return {**versions, "commit": commit, "uncommitted_changes": dirty,
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
+
+
 def compute_cell(cell: Cell, protocol: Protocol) -> dict:
     """Run one cell; returns its result (the cell's fields, its scores, its wall time)."""
     started = time.perf_counter()
@@ -266,7 +302,7 @@ def compute_cell(cell: Cell, protocol: Protocol) -> dict:
         else:
             result = run_dqn(cell, protocol)
     return {**dataclasses.asdict(cell), **result,
-            "wall_seconds": round(time.perf_counter() - started, 1)}
+            "wall_seconds": round(time.perf_counter() - started, 1), "provenance": provenance()}
 
 
 def _cell_path(out: pathlib.Path, cell: Cell) -> pathlib.Path:

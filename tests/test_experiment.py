@@ -2,6 +2,7 @@
 
 import csv
 import json
+import pathlib
 
 import numpy as np
 import pytest
@@ -197,6 +198,23 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
     assert main(argv) == 0
     assert "1 cells to run" in capsys.readouterr().out
     assert not failure.exists()  # the retry succeeded
+
+
+def test_a_cell_records_what_produced_it():
+    import subprocess
+
+    import torch
+
+    from testbed.experiment import PROTOCOLS, Cell, compute_cell
+
+    cell = Cell("mountain-car", "dqn-state", 1, 0)
+    provenance = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"])["provenance"]
+    assert provenance["torch"] == torch.__version__ and "stable_baselines3" in provenance
+    checkout = subprocess.run(["git", "-C", str(pathlib.Path(__file__).parent), "rev-parse",
+                               "HEAD"], capture_output=True, text=True)
+    if checkout.returncode == 0:  # run from a git checkout, as CI is
+        assert provenance["commit"] == checkout.stdout.strip()
+        assert isinstance(provenance["uncommitted_changes"], bool)
 
 
 @pytest.mark.parametrize("workers, whom", [(1, "driver"), (2, "driver"), (2, "group")])
