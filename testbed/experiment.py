@@ -294,7 +294,7 @@ def provenance() -> dict:
 
 def compute_cell(cell: Cell, protocol: Protocol) -> dict:
     """Run one cell; returns its result (the cell's fields, its scores, its wall time)."""
-    started = time.perf_counter()
+    started, made_by = time.perf_counter(), provenance()  # the code as it was at the start
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:
             with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
@@ -302,7 +302,7 @@ def compute_cell(cell: Cell, protocol: Protocol) -> dict:
         else:
             result = run_dqn(cell, protocol)
     return {**dataclasses.asdict(cell), **result,
-            "wall_seconds": round(time.perf_counter() - started, 1), "provenance": provenance()}
+            "wall_seconds": round(time.perf_counter() - started, 1), "provenance": made_by}
 
 
 def _cell_path(out: pathlib.Path, cell: Cell) -> pathlib.Path:
