@@ -570,11 +570,10 @@ def cmd_experiment(args) -> None:
         if not (out / "cells").is_dir():
             raise CommandError(f"{out} holds no experiment (no cells folder); run it first "
                                f"without --report")
-        manifest = json.loads((out / "experiment.json").read_text())
-        if (manifest["task"], manifest["preset"]) != (args.task, args.preset):
-            raise CommandError(f"{out} holds a {manifest['task']} {manifest['preset']} "
-                               f"experiment: use --task {manifest['task']} --preset "
-                               f"{manifest['preset']}")
+        try:
+            experiment.check_folder(out, args.task, args.preset)
+        except ValueError as error:
+            raise CommandError(str(error)) from error
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
         print(experiment.grid_progress(args.task, args.preset, args.seeds, results))

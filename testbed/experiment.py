@@ -406,6 +406,22 @@ def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
             for budget in protocol.budgets for seed in range(seeds)]
 
 
+def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
+    """Refuse a folder that holds another task's or preset's experiment, or one on another
+    env version (its cells would not be comparable). A folder with no manifest passes."""
+    manifest_path = pathlib.Path(out) / "experiment.json"
+    if not manifest_path.is_file():
+        return
+    previous = json.loads(manifest_path.read_text())
+    expected = {"task": task, "env_id": TASKS[task], "preset": preset}
+    if {k: previous.get(k) for k in expected} != expected:
+        raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
+                         f"experiment on {previous.get('env_id', 'an older env version')}, "
+                         f"not {expected['env_id']} ({task} {preset} was asked); use "
+                         f"--task {previous.get('task')} --preset {previous.get('preset')} or "
+                         f"another --out")
+
+
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
         progress=print, agents: list[str] | None = None,
         budgets: list[int] | None = None) -> list[dict]:
@@ -427,14 +443,8 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     (out / "cells").mkdir(parents=True, exist_ok=True)
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
                 "protocol": dataclasses.asdict(protocol)}
+    check_folder(out, task, preset)
     manifest_path = out / "experiment.json"
-    if manifest_path.is_file():
-        previous = json.loads(manifest_path.read_text())
-        identity = ("task", "env_id", "preset")  # a new env version invalidates old cells
-        if {k: previous.get(k) for k in identity} != {k: manifest[k] for k in identity}:
-            raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
-                             f"experiment on {previous.get('env_id', 'an older env version')}, "
-                             f"not {manifest['env_id']}; use another --out")
     atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
             if not _cell_path(out, c).is_file()
