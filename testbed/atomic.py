@@ -31,13 +31,24 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
     try:
         yield temporary
         os.replace(temporary, path)
+        _sync_directory(path.parent)
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
 
 
+def _sync_directory(folder: pathlib.Path) -> None:
+    """Sync a folder's entries, so that a rename survives a power loss as well as a kill."""
+    descriptor = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
+
+
 def write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically, its bytes synced to the disk before the rename."""
+    """Write ``text`` to ``path`` atomically: its bytes are synced before the rename, and
+    the folder after it."""
     with replacing(path) as temporary, open(temporary, "w", newline="") as file:
         file.write(text)
         file.flush()

@@ -577,6 +577,10 @@ def cmd_experiment(args) -> None:
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
         print(experiment.grid_progress(args.task, args.preset, args.seeds, results))
+        failed = experiment.unretried_failures(out)
+        if failed:
+            print(f"{len(failed)} cells failed and are not retried yet ({', '.join(failed)}); "
+                  f"tracebacks in {out / 'failures'}")
         return
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,

@@ -487,6 +487,13 @@ def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> st
             f"{len(protocol.budgets)} budgets x {seeds} seeds)")
 
 
+def unretried_failures(out: pathlib.Path) -> list[str]:
+    """The cells whose last try failed and that no later run has stored (their tracebacks
+    are in ``out/failures``)."""
+    return sorted(p.stem for p in (pathlib.Path(out) / "failures").glob("*.txt")
+                  if not (pathlib.Path(out) / "cells" / f"{p.stem}.json").is_file())
+
+
 def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one)."""
     results = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]

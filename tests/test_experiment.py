@@ -194,10 +194,16 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-1ep-seed1.json"]
     failure = out / "failures" / "dqn-state-1ep-seed0.txt"
     assert "Traceback" in failure.read_text() and "broken_for_seed_0" in failure.read_text()
+    report = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+              "--seeds", "2", "--out", str(out), "--report"]
+    assert main(report) == 0
+    assert "1 cells failed and are not retried yet (dqn-state-1ep-seed0)" in capsys.readouterr().out
     monkeypatch.setattr(experiment, "run_dqn", run_dqn)
     assert main(argv) == 0
     assert "1 cells to run" in capsys.readouterr().out
     assert not failure.exists()  # the retry succeeded
+    assert main(report) == 0
+    assert "failed" not in capsys.readouterr().out
 
 
 def test_a_cell_records_what_produced_it():

@@ -23,3 +23,14 @@ def test_a_failed_write_keeps_the_old_file_and_leaves_no_temporary(tmp_path):
         raise RuntimeError("killed midway")
     assert path.read_text() == "old"
     assert os.listdir(tmp_path) == ["results.json"]
+
+
+def test_the_rename_is_synced_to_the_disk_with_the_bytes(tmp_path, monkeypatch):
+    import stat
+
+    synced = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: synced.append(os.fstat(fd).st_mode) or fsync(fd))
+    atomic.write_text(tmp_path / "cell.json", "{}")
+    assert [stat.S_ISREG(m) for m in synced] == [True, False]  # the file, then its folder
+    assert stat.S_ISDIR(synced[1])
