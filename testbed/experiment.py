@@ -228,6 +228,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     train_config.seed = cell.seed
     train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
     trainer.train(data, work / "model", model_config, train_config, cache_root=work / "cache")
+    training = training_summary(work / "model" / trainer.METRICS)
     model = trainer.load_model(work / "model", env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     kind = "first" if cell.task == "racing" else "end"
@@ -235,7 +236,25 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     metric = agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened" else None
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
-    return _evaluate(env, agent.act, protocol.evaluation_episodes)
+    return {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training}
+
+
+def training_summary(metrics_path: pathlib.Path, points: int = 20) -> dict:
+    """How a cell's model trained, from the trainer's metrics log, so that a failing seed
+    can be read without training it again: the loss and gradient norm at ``points`` logged
+    steps evenly spread (the last included), the lowest loss and where it was."""
+    logged = [json.loads(line) for line in pathlib.Path(metrics_path).read_text().splitlines()]
+    if not logged:
+        raise ValueError(f"{metrics_path} logs no training step")
+    every = max(1, len(logged) // points)
+    curve = logged[len(logged) - 1::-every][::-1]  # counted back from the last step
+    lowest = min(logged, key=lambda m: m["loss"])
+    norms = sorted(m["grad_norm"] for m in logged)
+    return {"steps": logged[-1]["step"], "final_loss": logged[-1]["loss"],
+            "lowest_loss": lowest["loss"], "lowest_loss_step": lowest["step"],
+            "grad_norm_median": norms[len(norms) // 2], "grad_norm_max": norms[-1],
+            "curve": [[m["step"], round(m["loss"], 3), round(m["grad_norm"], 3)]
+                      for m in curve]}
 
 
 @contextlib.contextmanager

@@ -26,6 +26,9 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     assert dqn["train_steps"] >= 2 and 0 <= dqn["success_rate"] <= 1
     aif = out / "cells" / "active-inference-1ep-seed0.json"
     before = json.loads(aif.read_text())
+    training = before["training"]  # read from the cell's own training log
+    assert training["curve"][-1][0] == training["steps"] > 0
+    assert training["lowest_loss"] <= training["final_loss"]
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
@@ -35,6 +38,24 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
         {k: v for k, v in before.items() if k != "wall_seconds"}
 
 
+def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
+    from testbed.experiment import training_summary
+
+    log = tmp_path / "metrics.jsonl"
+    losses = [100.0 - step / 10 for step in range(50, 2001, 50)]  # 40 logged steps
+    losses[29] = -500.0  # the lowest, at step 1500
+    log.write_text("".join(json.dumps({"step": 50 * (i + 1), "loss": loss, "grad_norm": i})
+                           + "\n" for i, loss in enumerate(losses)))
+    summary = training_summary(log, points=20)
+    assert summary["steps"] == 2000 and summary["final_loss"] == losses[-1]
+    assert (summary["lowest_loss"], summary["lowest_loss_step"]) == (-500.0, 1500)
+    assert (summary["grad_norm_median"], summary["grad_norm_max"]) == (20, 39)
+    assert [point[0] for point in summary["curve"]] == list(range(100, 2001, 100))
+    log.write_text("")
+    with pytest.raises(ValueError, match="logs no training step"):
+        training_summary(log)
+
+
 def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path):
     out = tmp_path / "racing"
     assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
@@ -42,6 +63,7 @@ def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path):
     cells = {p.stem: json.loads(p.read_text()) for p in (out / "cells").glob("*.json")}
     assert sorted(cells) == ["active-inference-1ep-seed0", "dqn-cnn-1ep-seed0"]
     assert cells["dqn-cnn-1ep-seed0"]["train_steps"] == 20  # one 20-step episode, then stopped
+    assert cells["active-inference-1ep-seed0"]["training"]["steps"] > 0
     assert all(c["mean_steps"] == 20 and np.isfinite(c["mean_return"]) for c in cells.values())
     manifest = json.loads((out / "experiment.json").read_text())
     assert manifest["env_id"] == "testbed/RacingDiscrete-v0"
