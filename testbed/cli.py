@@ -594,7 +594,7 @@ def cmd_experiment(args) -> None:
     print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")
     for row in experiment.summarise(
             json.loads((out / "results.json").read_text())["cells"]):
-        print(f"{row['agent']:<18} {row['budget']:>6} episodes  success "
+        print(f"{row['agent']:<21} {row['budget']:>6} episodes  success "
               f"{row['success_mean']:.2f} +- {row['success_std']:.2f}  return "
               f"{row['return_mean']:.1f} +- {row['return_std']:.1f}  ({row['seeds']} seeds)")
 
