@@ -46,10 +46,15 @@ def _sync_directory(folder: pathlib.Path) -> None:
         os.close(descriptor)
 
 
-def write_text(path, text: str) -> None:
-    """Write ``text`` to ``path`` atomically: its bytes are synced before the rename, and
+def write_bytes(path, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically: its bytes are synced before the rename, and
     the folder after it."""
-    with replacing(path) as temporary, open(temporary, "w", newline="") as file:
-        file.write(text)
+    with replacing(path) as temporary, open(temporary, "wb") as file:
+        file.write(data)
         file.flush()
         os.fsync(file.fileno())
+
+
+def write_text(path, text: str) -> None:
+    """:func:`write_bytes` of ``text`` in UTF-8."""
+    write_bytes(path, text.encode())

@@ -328,12 +328,16 @@ def cmd_evaluate_model(args) -> None:
 
 
 def _run_env_kwargs(run_dir) -> dict:
-    """The observation settings the model was trained with, from its dataset's metadata."""
+    """The observation settings the model was trained with: from the run's config.json, or,
+    for runs trained before it kept them, from its dataset's metadata."""
     config = pathlib.Path(run_dir) / "config.json"
     if not config.is_file():
         raise CommandError(f"{run_dir} is not a training run (no config.json); "
                            "make one with testbed train")
-    data = pathlib.Path(json.loads(config.read_text())["data"])
+    settings = json.loads(config.read_text())
+    if "env_kwargs" in settings.get("environment", {}):
+        return dict(settings["environment"]["env_kwargs"])
+    data = pathlib.Path(settings["data"])
     try:
         request = json.loads((data / "metadata.json").read_text())["testbed"]["request"]
     except (OSError, KeyError, json.JSONDecodeError) as error:

@@ -10,6 +10,7 @@ Part of the command-line layer: it composes tasks, datasets and training.
 
 from __future__ import annotations
 
+import base64
 import contextlib
 import csv
 import dataclasses
@@ -134,7 +135,10 @@ def _make_env(cell: Cell, protocol: Protocol):
     return env
 
 
-def _evaluate(env, act, episodes: int, base_seed: int = 1_000_000) -> dict:
+EVALUATION_SEED = 1_000_000  # episode i of every evaluation resets with seed EVALUATION_SEED + i
+
+
+def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED) -> dict:
     """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions."""
     successes, returns, steps = [], [], []
     for index in range(episodes):
@@ -234,9 +238,20 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     kind = "first" if cell.task == "racing" else "end"
     preference = agents.preference_from_demonstration(model, observations, actions, kind=kind)
     metric = agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened" else None
+    agents.save_preference(work / "model" / PREFERENCE, preference, metric, env_id=env_id,
+                           kind=kind, demonstration_steps=len(actions))
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
-    return {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training}
+    kept = {name: base64.b64encode((work / "model" / name).read_bytes()).decode()
+            for name in KEPT_MODEL_FILES}
+    return {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training,
+            "model_files": kept}
+
+
+PREFERENCE = "preference.json"
+#: what a cell keeps of its model under OUT/models/<cell>: enough for ``testbed run`` to act
+#: with it again (the preference holds the whitening), and its training log
+KEPT_MODEL_FILES = ("checkpoint.pt", "config.json", PREFERENCE, "metrics.jsonl")
 
 
 def training_summary(metrics_path: pathlib.Path, points: int = 20) -> dict:
@@ -332,9 +347,37 @@ def _cell_of(result: dict) -> Cell:
     return Cell(result["task"], result["agent"], result["budget"], result["seed"])
 
 
-def store_cell(result: dict, out: pathlib.Path) -> dict:
-    """Write a cell's result atomically under ``out/cells``; returns it."""
-    path = _cell_path(out, _cell_of(result))
+def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
+    return out / "models" / cell.name
+
+
+def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path) -> str:
+    """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
+    did: its planner, preference and episode seeds (the planner's own draws differ)."""
+    planner = protocol.active_inference[cell.agent].planner
+    flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
+    tree = " ".join(f"--{flag} {planner[field]}" for flag, field in flags.items())
+    limit = f" --max-steps {protocol.max_steps}" if protocol.max_steps else ""
+    with contextlib.suppress(ValueError):  # a folder under the working one reads shorter
+        model = model.relative_to(pathlib.Path.cwd())
+    return (f"testbed run {TASKS[cell.task]} --model {model} --preference {model / PREFERENCE} "
+            f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED}{limit}")
+
+
+def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None) -> dict:
+    """Write a cell's result atomically under ``out/cells`` (an active-inference cell's model
+    first, under ``out/models``, so that a stored cell always has it); returns it."""
+    cell = _cell_of(result)
+    path = _cell_path(out, cell)
+    kept = result.pop("model_files", None)
+    if kept:
+        folder = _model_folder(out, cell)
+        folder.mkdir(parents=True, exist_ok=True)
+        for name, data in kept.items():
+            atomic.write_bytes(folder / name, base64.b64decode(data))
+        result["model"] = str(folder.relative_to(out))
+        if protocol is not None:
+            result["replay"] = replay_command(cell, protocol, folder)
     atomic.write_text(path, json.dumps(result, indent=1))
     (out / "failures" / f"{path.stem}.txt").unlink(missing_ok=True)  # an earlier try's
     fault_point("experiment-cell")
@@ -343,7 +386,7 @@ def store_cell(result: dict, out: pathlib.Path) -> dict:
 
 def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     """Run one cell and store its result atomically; returns the result."""
-    return store_cell(compute_cell(cell, protocol), out)
+    return store_cell(compute_cell(cell, protocol), out, protocol)
 
 
 class CellsFailed(RuntimeError):
@@ -483,7 +526,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
                     atomic.write_text(out / "failures" / f"{name}.txt", result["failed"])
                     progress(f"FAILED {name}: {result['failed'].strip().splitlines()[-1]}")
                     continue
-                store_cell(result, out)
+                store_cell(result, out, protocol)
                 progress(f"done {name}: success {result['success_rate']:.2f}")
                 report(out, task)
     except ray_jobs.RayUnavailable as error:

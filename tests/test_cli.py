@@ -1,6 +1,7 @@
 """The command line: list, info, render and bench, and its errors."""
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -274,7 +275,7 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
 
 
 def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):
-    _, run = _debug_run(tmp_path, "pixels", 3, 20)
+    data, run = _debug_run(tmp_path, "pixels", 3, 20)
     strip = tmp_path / "strip.gif"
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
                  "--K", "2", "--D", "1", "--N", "2", "--strip", str(strip)]) == 0
@@ -285,6 +286,11 @@ def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_pat
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--first-belief",
                  "bayes"]) == 2
     assert "for vector observations; this model reads pixels" in capsys.readouterr().err
+    environment = json.loads((run / "config.json").read_text())["environment"]
+    assert environment == {"env_id": "testbed/MountainCar-v1", "env_kwargs": {"obs_mode": "pixels"}}
+    shutil.rmtree(data)  # the run keeps its observation settings: it acts on pixels without it
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "2", "--max-steps", "5"]) == 0
 
 
 def test_run_starts_from_the_bayes_first_belief_over_the_training_starts(tmp_path, capsys):

@@ -3,6 +3,7 @@
 import csv
 import json
 import pathlib
+import shlex
 
 import numpy as np
 import pytest
@@ -29,6 +30,15 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     training = before["training"]  # read from the cell's own training log
     assert training["curve"][-1][0] == training["steps"] > 0
     assert training["lowest_loss"] <= training["final_loss"]
+    kept = out / before["model"]  # the cell's model, kept: it acts again without retraining
+    assert sorted(p.name for p in kept.iterdir()) == sorted(
+        ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
+    replay = shlex.split(before["replay"])
+    assert replay[:2] == ["testbed", "run"] and str(kept) in replay
+    capsys.readouterr()
+    assert main([*replay[1:], "--summary", str(tmp_path / "replay.json")]) == 0
+    replayed = json.loads((tmp_path / "replay.json").read_text())
+    assert replayed["episodes"] == 2
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
@@ -162,13 +172,17 @@ def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp
     assert main([*argv, "--out", str(tmp_path / "local")]) == 0
     stored = []
     store = experiment.store_cell
-    monkeypatch.setattr(experiment, "store_cell", lambda r, out: stored.append(r) or store(r, out))
+    monkeypatch.setattr(experiment, "store_cell",
+                        lambda r, out, protocol: stored.append(r) or store(r, out, protocol))
     assert main([*argv, "--ray", "--out", str(tmp_path / "ray")]) == 0
     assert sorted(r["agent"] for r in stored) == ["active-inference", "dqn-state"]  # by the driver
     for name in ("dqn-state-1ep-seed0.json", "active-inference-1ep-seed0.json"):
         local, ray = (json.loads((tmp_path / where / "cells" / name).read_text())
                       for where in ("local", "ray"))
         local.pop("wall_seconds"), ray.pop("wall_seconds")
+        if "model" in ray:  # each names its own folder, where the driver wrote the model
+            assert (tmp_path / "ray" / ray["model"] / "checkpoint.pt").is_file()
+            assert ray.pop("replay").replace("/ray/", "/local/") == local.pop("replay")
         assert ray == local
 
 

@@ -223,6 +223,17 @@ def _batch(dataset: SequenceDataset, indices: torch.Tensor, device) -> dict[str,
     return {key: torch.stack([item[key] for item in items]).to(device) for key in items[0]}
 
 
+def dataset_environment(data_dir) -> dict:
+    """The env id and kwargs the dataset was recorded with (empty if it does not say), kept
+    in the run's config.json so that the model can act after its dataset is gone."""
+    try:
+        metadata = json.loads((pathlib.Path(data_dir) / "metadata.json").read_text())
+        request = metadata["testbed"]["request"]
+        return {"env_id": request["env_id"], "env_kwargs": dict(request.get("env_kwargs", {}))}
+    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+        return {}
+
+
 def train(
     data_dir,
     run_dir,
@@ -288,6 +299,7 @@ def train(
                 "train": train_config.to_json(),
                 "data": str(pathlib.Path(data_dir).resolve()),
                 "dataset_fingerprint": dataset.fingerprint,
+                "environment": dataset_environment(data_dir),
             },
             indent=1,
         )
