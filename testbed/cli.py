@@ -10,6 +10,7 @@ import argparse
 import contextlib
 import json
 import math
+import os
 import pathlib
 import sys
 import time
@@ -583,8 +584,8 @@ def cmd_experiment(args) -> None:
         print(experiment.grid_progress(args.task, args.preset, args.seeds, results))
         failed = experiment.unretried_failures(out)
         if failed:
-            print(f"{len(failed)} cells failed and are not retried yet ({', '.join(failed)}); "
-                  f"tracebacks in {out / 'failures'}")
+            print(f"{experiment.cells(len(failed))} failed and not retried yet "
+                  f"({', '.join(failed)}); tracebacks in {out / 'failures'}")
         return
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
@@ -911,6 +912,9 @@ def main(argv: list[str] | None = None) -> int:
     except CommandError as error:
         print(f"testbed {args.command}: error: {error}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (``testbed ... | head``): stop quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error at exit
+        return 141  # the shell's status for a SIGPIPE death
     return 0
 
 

@@ -514,7 +514,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
     # is a whole low-budget column
     done = sum(_cell_path(out, c).is_file() for c in cells_for(task, protocol, seeds))
-    progress(f"{len(todo)} cells to run, {done} already done in {out / 'cells'}")
+    progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}")
     failures = []
     try:
         with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address) as finished:
@@ -537,6 +537,11 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
                           f"the others are stored. Tracebacks: {out / 'failures'}; rerun the "
                           f"same command to retry only the missing cells")
     return results
+
+
+def cells(count: int) -> str:
+    """``1 cell``, ``2 cells``."""
+    return f"{count} cell{'' if count == 1 else 's'}"
 
 
 def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> str:

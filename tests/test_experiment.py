@@ -4,6 +4,8 @@ import csv
 import json
 import pathlib
 import shlex
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -42,7 +44,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
-    assert "1 cells to run, 15 already done" in capsys.readouterr().out
+    assert "1 cell to run, 15 already done" in capsys.readouterr().out
     after = json.loads(aif.read_text())
     assert {k: v for k, v in after.items() if k != "wall_seconds"} == \
         {k: v for k, v in before.items() if k != "wall_seconds"}
@@ -205,6 +207,12 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert row in printed and "1 of 24 cells (4 arms x 2 budgets x 3 seeds)" in printed
     assert row in (out / "results.md").read_text()  # rebuilt, and no cell was run
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
+    reader_gone = subprocess.Popen(  # as ``testbed ... --report | head -0``
+        [sys.executable, "-m", "testbed.cli", *base, "--seeds", "3", "--report"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    reader_gone.stdout.close()
+    _, errors = reader_gone.communicate(timeout=120)
+    assert (reader_gone.returncode, errors) == (141, "")
     assert main([*base[:-3], "paper", "--out", str(out), "--report"]) == 2
     assert "use --task mountain-car --preset smoke" in capsys.readouterr().err
 
@@ -233,10 +241,10 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
     report = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
               "--seeds", "2", "--out", str(out), "--report"]
     assert main(report) == 0
-    assert "1 cells failed and are not retried yet (dqn-state-1ep-seed0)" in capsys.readouterr().out
+    assert "1 cell failed and not retried yet (dqn-state-1ep-seed0)" in capsys.readouterr().out
     monkeypatch.setattr(experiment, "run_dqn", run_dqn)
     assert main(argv) == 0
-    assert "1 cells to run" in capsys.readouterr().out
+    assert "1 cell to run" in capsys.readouterr().out
     assert not failure.exists()  # the retry succeeded
     assert main(report) == 0
     assert "failed" not in capsys.readouterr().out

@@ -101,3 +101,29 @@ def test_the_observation_camera_is_a_frustum_holding_what_it_saw(tmp_path):
                 if chunk.entity_path == "/scene/cameras/robot_eye"
                 and any("Pinhole" in str(c) for c in chunk.to_record_batch().schema.names)]
     assert pinholes
+
+
+def test_videos_plots_checkpoints_and_preferences_are_readable_as_plain_files_would_be(tmp_path):
+    import numpy as np
+    import torch
+
+    from training.agent import save_preference
+    from training.model import Gaussian
+    from training.trainer import save_checkpoint
+    from viz.plots import training_curves
+    from viz.video import write_video
+
+    plain = tmp_path / "plain"
+    plain.write_text("x")
+    (tmp_path / "metrics.jsonl").write_text(
+        '{"step": 1, "loss": 2.0, "kl": 1.0, "nll": 1.0, "grad_norm": 1.0}\n')
+    written = [write_video([np.zeros((8, 8, 3), np.uint8)] * 2, tmp_path / "a.gif", fps=5),
+               training_curves(tmp_path / "metrics.jsonl", tmp_path / "curves.png")]
+    save_checkpoint(tmp_path / "checkpoint.pt", {"step": 1})
+    save_preference(tmp_path / "preference.json", Gaussian(torch.zeros(2), torch.ones(2)))
+    written += [tmp_path / "checkpoint.pt", tmp_path / "preference.json"]
+    mode = plain.stat().st_mode & 0o777
+    assert {path.name: oct(path.stat().st_mode & 0o777) for path in written} == \
+        {path.name: oct(mode) for path in written}
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
+        ["plain", "metrics.jsonl", *(p.name for p in written)])  # no temporary left

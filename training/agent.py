@@ -7,14 +7,13 @@ built through the posterior from a demonstration and saved as a small JSON file.
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 
 import gymnasium as gym
 import numpy as np
 import torch
 
+from testbed import atomic  # stdlib only, as testbed.faults in the trainer
 from training.data import action_vectors
 from training.model import Gaussian, StateSpaceModel
 from training.planner import Plan, Planner, PlannerConfig, RiskMetric, discrete_policies
@@ -145,10 +144,7 @@ def save_preference(path, preference: Gaussian, metric: RiskMetric | None = None
     extra = {} if metric is None else {"risk_metric": metric.to_json()}
     text = json.dumps({"mean": preference.mean.tolist(), "std": preference.std.tolist(),
                        **extra, **provenance}, indent=1)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    with os.fdopen(handle, "w") as file:
-        file.write(text)
-    os.replace(temporary, path)
+    atomic.write_text(path, text)
 
 
 def load_preference(path, state_size: int) -> Gaussian:

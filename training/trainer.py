@@ -12,16 +12,15 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import pathlib
 import shutil
-import tempfile
 import time
 from collections.abc import Callable
 
 import gymnasium as gym
 import torch
 
+from testbed import atomic  # stdlib only, as testbed.faults
 from testbed.faults import fault_point
 from training import LR_SCHEDULES
 from training.data import SequenceDataset
@@ -162,14 +161,8 @@ def _space_signature(dataset: SequenceDataset) -> dict:
 
 def save_checkpoint(path: pathlib.Path, payload: dict) -> None:
     """Write to a temporary file beside ``path``, then rename: a kill leaves the old one."""
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    os.close(handle)
-    try:
+    with atomic.replacing(path) as temporary:
         torch.save(payload, temporary)
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
 
 
 def load_checkpoint(path) -> dict:

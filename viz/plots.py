@@ -4,11 +4,11 @@ one decision, as bars of risk, ambiguity and G (the paper's figures 6 and 7)."""
 from __future__ import annotations
 
 import json
-import os
 import pathlib
-import tempfile
 
 import numpy as np
+
+from testbed import atomic
 
 
 def _pyplot():
@@ -24,10 +24,8 @@ def _save(figure, path) -> pathlib.Path:
     """Write atomically: the PNG appears only when complete."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".png")
-    os.close(handle)
-    figure.savefig(temporary)
-    os.replace(temporary, path)
+    with atomic.replacing(path, suffix=".png") as temporary:
+        figure.savefig(temporary)
     return path
 
 

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import os
 import pathlib
-import tempfile
 from collections.abc import Iterable
 
 import imageio.v3 as iio
 import numpy as np
+
+from testbed import atomic
 
 VIDEO_SUFFIXES = (".gif", ".mp4")
 
@@ -27,18 +27,12 @@ def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:
     if stack.ndim != 4 or stack.shape[-1] != 3 or stack.dtype != np.uint8:
         raise ValueError(f"frames must be (T, H, W, 3) uint8, got {stack.shape} {stack.dtype}")
     path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(suffix=path.suffix, dir=path.parent, prefix=".partial-")
-    os.close(handle)
-    try:
+    with atomic.replacing(path, suffix=path.suffix) as temporary:
         if path.suffix.lower() == ".gif":
             iio.imwrite(temporary, stack, extension=".gif", duration=1000.0 / fps, loop=0)
         else:
             iio.imwrite(temporary, stack, extension=".mp4", fps=fps, codec="libx264",
                         macro_block_size=1)
-        os.replace(temporary, path)
-    finally:
-        if os.path.exists(temporary):
-            os.unlink(temporary)
     return path
 
 
