@@ -87,6 +87,18 @@ def _step_list(text: str) -> tuple[int, ...]:
     return steps
 
 
+def _horizon_list(text: str) -> tuple[int, ...]:
+    """``1,10,90`` -> (1, 10, 90): the open-loop horizons of ``evaluate-model``."""
+    try:
+        steps = _step_list(text)
+    except argparse.ArgumentTypeError:
+        steps = (0,)
+    if steps[0] < 1:
+        raise argparse.ArgumentTypeError(
+            f"expected horizons >= 1 separated by commas, such as 1,10,30,90; got {text!r}")
+    return steps
+
+
 def cmd_list(args) -> None:
     ids = _registered_ids()
     width = max(map(len, ids))
@@ -322,7 +334,8 @@ def cmd_evaluate_model(args) -> None:
     from training import evaluation, trainer
 
     try:
-        result = evaluation.evaluate(args.run_dir, args.data, max_episodes=args.max_episodes)
+        result = evaluation.evaluate(args.run_dir, args.data, max_episodes=args.max_episodes,
+                                     horizons=args.horizons)
     except (trainer.CheckpointError, ValueError) as error:
         raise CommandError(str(error)) from error
     print(json.dumps(result, indent=None if args.json else 1))
@@ -802,6 +815,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("run_dir", metavar="RUN", help="run folder, or one snapshot .pt file")
     sub.add_argument("--data", required=True)
     sub.add_argument("--max-episodes", type=_positive)
+    sub.add_argument("--horizons", type=_horizon_list, default=(1, 10, 30), metavar="STEPS",
+                     help="open-loop horizons, e.g. 1,10,30,90 (a planner imagines K x D steps)")
     sub.add_argument("--json", action="store_true", help="one line")
     sub.set_defaults(run=cmd_evaluate_model)
 

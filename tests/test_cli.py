@@ -66,7 +66,9 @@ def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monk
                                   ["run", "testbed/MountainCar-v1", "--model", "r",
                                    "--explain-at", "5,x"],
                                   ["run", "testbed/MountainCar-v1", "--model", "r",
-                                   "--explain-at", "-1"]])
+                                   "--explain-at", "-1"],
+                                  ["evaluate-model", "r", "--data", "d", "--horizons", "0,10"],
+                                  ["evaluate-model", "r", "--data", "d", "--horizons", "ten"]])
 def test_argument_types_are_checked_before_any_work(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -102,6 +104,11 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert set(result["probe_r2"]["ridge"]) == {"position", "velocity"}
     assert result["open_loop_mse"]["1"] is not None
+    assert main(["evaluate-model", str(run), "--data", str(data), "--json", "--horizons",
+                 "60,1,30"]) == 0
+    long = json.loads(capsys.readouterr().out)["open_loop_mse"]
+    assert list(long) == ["1", "30", "60"] and long["60"] is None  # 40-step episodes
+    assert long["1"] is not None and long["30"] == result["open_loop_mse"]["30"]
     assert set(result["baseline_mse"]["30"]) == {"hold_last_filtered", "constant_velocity"}
     # a dataset of another task, and a second run into the same folder, are refused
     assert main(["train", "testbed/MountainCarContinuous-v1", "--data", str(data), "--out",

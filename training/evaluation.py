@@ -2,7 +2,8 @@
 
 - posterior reconstruction error: the likelihood mean of each filtered state against
   its observation (mean squared error per element);
-- open-loop error at horizons 1, 10 and 30: filter 5 observations, then roll the prior
+- open-loop error at horizons (1, 10 and 30 unless asked; a planner imagining K x D steps
+  wants that one too): filter 5 observations, then roll the prior
   forward under the real actions (mean of 10 imagined samples), against baselines that
   need no model (vectors: hold the last filtered value, constant-velocity extrapolation;
   images: copy the last frame, the mean training frame);
@@ -78,8 +79,14 @@ def mlp_probe(train_x, train_y, test_x, test_y, steps: int = 2000, seed: int = 0
 
 
 def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, seed: int = 0,
-             max_episodes: int | None = None) -> dict:
+             max_episodes: int | None = None, horizons: tuple[int, ...] = HORIZONS) -> dict:
+    """Every measure above; an open-loop horizon that no held-out episode is long enough for
+    (FILTER_STEPS + horizon steps) is None."""
     import minari
+
+    horizons = tuple(sorted(set(horizons)))
+    if not horizons or horizons[0] < 1:
+        raise ValueError(f"open-loop horizons must be integers >= 1, got {list(horizons)}")
 
     dataset = minari.MinariDataset(data_dir)
     model = load_model(run_dir, dataset.observation_space, dataset.action_space)
@@ -91,8 +98,8 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
     torch.manual_seed(seed)
     features = {"train": [], "test": []}
     truths = {"train": [], "test": []}
-    reconstruction, open_loop = [], {h: [] for h in HORIZONS}
-    baselines = {h: {} for h in HORIZONS}
+    reconstruction, open_loop = [], {h: [] for h in horizons}
+    baselines = {h: {} for h in horizons}
     probe_keys = None
     frame_sum, frame_count = None, 0
     for index, episode in enumerate(dataset.iterate_episodes(range(total))):
@@ -115,7 +122,7 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
         with torch.no_grad():
             reconstruction.append(float(((model.decode(means[0]).mean - targets) ** 2).mean()))
             _open_loop(model, observations, targets, actions, samples, open_loop, baselines,
-                       frame_sum / max(frame_count, 1) if model.is_image else None)
+                       frame_sum / max(frame_count, 1) if model.is_image else None, horizons)
     result = {"episodes": {"probe_fit": split, "held_out": total - split},
               "posterior_reconstruction_mse": float(np.mean(reconstruction)),
               "open_loop_mse": {str(h): float(np.mean(v)) if v else None
@@ -134,10 +141,15 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
 
 
 @torch.no_grad()
-def _open_loop(model, observations, targets, actions, samples, errors, baselines, mean_frame):
-    """Windows of FILTER_STEPS filtered steps, then max(HORIZONS) imagined ones."""
-    longest = max(HORIZONS)
+def _open_loop(model, observations, targets, actions, samples, errors, baselines, mean_frame,
+               horizons):
+    """Windows of FILTER_STEPS filtered steps, then as many imagined ones as the longest
+    horizon the episode is long enough for; longer horizons get nothing from it."""
     length = len(targets)
+    fitting = [h for h in horizons if FILTER_STEPS + h <= length]
+    if not fitting:
+        return
+    longest = fitting[-1]
     for start in range(0, length - FILTER_STEPS - longest + 1, longest):
         window_obs = targets[start:start + FILTER_STEPS]
         window_act = actions[0, start:start + FILTER_STEPS]
@@ -150,7 +162,7 @@ def _open_loop(model, observations, targets, actions, samples, errors, baselines
         predicted = model.decode(imagined["states"]).mean.mean(0)
         truth = targets[start + FILTER_STEPS:start + FILTER_STEPS + longest]
         last = model.decode(torch.stack([p.mean for p in filtered["posteriors"]], 1)).mean.mean(0)
-        for horizon in HORIZONS:
+        for horizon in fitting:
             k = horizon - 1
             errors[horizon].append(float(((predicted[k] - truth[k]) ** 2).mean()))
             if model.is_image:
