@@ -212,7 +212,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
     import tasks
     from testbed import datasets
     from training import agent as agents
-    from training import trainer
+    from training import evaluation, trainer
     from training.planner import PlannerConfig
 
     torch.set_num_threads(1)
@@ -244,8 +244,9 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
     kept = {name: base64.b64encode((work / "model" / name).read_bytes()).decode()
             for name in KEPT_MODEL_FILES}
+    demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
     return {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training,
-            "model_files": kept}
+            "imagined_demonstration": demonstration, "model_files": kept}
 
 
 PREFERENCE = "preference.json"

@@ -32,6 +32,8 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     training = before["training"]  # read from the cell's own training log
     assert training["curve"][-1][0] == training["steps"] > 0
     assert training["lowest_loss"] <= training["final_loss"]
+    imagined = before["imagined_demonstration"]  # the demonstration imagined open loop
+    assert imagined["steps"] > 0 and imagined["final_mse"] >= 0
     kept = out / before["model"]  # the cell's model, kept: it acts again without retraining
     assert sorted(p.name for p in kept.iterdir()) == sorted(
         ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))

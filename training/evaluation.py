@@ -7,6 +7,9 @@
   forward under the real actions (mean of 10 imagined samples), against baselines that
   need no model (vectors: hold the last filtered value, constant-velocity extrapolation;
   images: copy the last frame, the mean training frame);
+- one recorded episode (a demonstration) imagined open loop from its first observation
+  under its own actions (:func:`imagined_episode`): a planner finds only the outcomes its
+  model imagines, and error on other data need not tell whether it imagines this one;
 - probes, where ``info`` holds low-dimensional ground truth: ridge regression and a small
   MLP from posterior means to the true state, fitted on some episodes and scored (R^2 per
   dimension) on held-out ones. The model itself never saw ``info``.
@@ -61,7 +64,7 @@ def mlp_probe(train_x, train_y, test_x, test_y, steps: int = 2000, seed: int = 0
     y_mean, y_scale = train_y.mean(0), train_y.std(0) + 1e-8
     inputs = torch.as_tensor((train_x - x_mean) / x_scale, dtype=torch.float32)
     targets = torch.as_tensor((train_y - y_mean) / y_scale, dtype=torch.float32)
-    with torch.random.fork_rng():
+    with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         net = torch.nn.Sequential(torch.nn.Linear(inputs.shape[1], 64), torch.nn.Tanh(),
                                   torch.nn.Linear(64, 64), torch.nn.Tanh(),
@@ -138,6 +141,30 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
             "mlp": dict(zip(probe_keys, mlp_probe(train_x, train_y, test_x, test_y, seed=seed),
                             strict=True))}
     return result
+
+
+@torch.no_grad()
+def imagined_episode(model, observations, actions, samples: int | None = None,
+                     seed: int = 0) -> dict:
+    """Imagine a recorded episode (``observations`` (T+1, ...), ``actions`` (T, ...)) open
+    loop from its first observation: the squared error of the imagined observations (the
+    mean of ``samples`` rollouts; 100 for vectors, 10 for images) against the recorded ones,
+    over the episode and at its last step. Draws from ``seed``; the global RNG is kept."""
+    samples = samples or (10 if model.is_image else 100)
+    observations = torch.as_tensor(np.asarray(observations))
+    actions = torch.as_tensor(action_vectors(np.asarray(actions), model.action_space))
+    if len(observations) != len(actions) + 1 or len(actions) < 1:
+        raise ValueError(f"an episode has one observation more than actions, and at least one "
+                         f"action; got {len(observations)} and {len(actions)}")
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        first = model.observe(observations[None, :1].expand(samples, 1, *observations.shape[1:]),
+                              torch.zeros(samples, 1, model.action_size))
+        imagined = model.imagine(first["states"][:, -1], actions[None].expand(samples, -1, -1))
+    truth = model.prepare_observations(observations[1:])
+    errors = torch.stack([((model.decode(imagined["states"][:, t]).mean.mean(0) - truth[t]) ** 2)
+                          .mean() for t in range(len(actions))])
+    return {"steps": len(actions), "mse": float(errors.mean()), "final_mse": float(errors[-1])}
 
 
 @torch.no_grad()

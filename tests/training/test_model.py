@@ -257,3 +257,33 @@ def test_lstm_transition_keeps_a_deterministic_memory_in_the_state():
     assert not torch.allclose(left.mean[:, 3:], right.mean[:, 3:])
     imagined = model.imagine(rollout["states"][:, -1], torch.zeros(2, 4, 2))
     assert imagined["states"].shape == (2, 4, model.state_dim)
+
+
+def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vector_dataset,
+                                                                              image_dataset,
+                                                                              tmp_path):
+    import minari
+
+    from training.evaluation import imagined_episode
+
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 300
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    dataset = minari.MinariDataset(vector_dataset)
+    trained = load_model(tmp_path / "run", dataset.observation_space, dataset.action_space)
+    untrained = StateSpaceModel(dataset.observation_space, dataset.action_space, model_config)
+    episode = next(dataset.iterate_episodes())
+    observations, actions = episode.observations, episode.actions
+    before = torch.get_rng_state()
+    score = imagined_episode(trained, observations, actions, seed=3)
+    assert torch.equal(torch.get_rng_state(), before)  # an agent's draws are not moved
+    assert score == imagined_episode(trained, observations, actions, seed=3)
+    assert score["steps"] == len(actions)
+    assert score["mse"] < imagined_episode(untrained, observations, actions, seed=3)["mse"]
+    with pytest.raises(ValueError, match="one observation more than actions"):
+        imagined_episode(trained, observations[:-1], actions)
+    images = minari.MinariDataset(image_dataset)
+    image_model = StateSpaceModel(images.observation_space, images.action_space,
+                                  preset("debug", images.observation_space)[0])
+    frames = next(images.iterate_episodes())
+    assert imagined_episode(image_model, frames.observations, frames.actions)["final_mse"] >= 0
