@@ -614,7 +614,8 @@ def cmd_experiment(args) -> None:
             json.loads((out / "results.json").read_text())["cells"]):
         print(f"{row['agent']:<21} {row['budget']:>6} episodes  success "
               f"{row['success_mean']:.2f} +- {row['success_std']:.2f}  return "
-              f"{row['return_mean']:.1f} +- {row['return_std']:.1f}  ({row['seeds']} seeds)")
+              f"{row['return_mean']:.1f} +- {row['return_std']:.1f}  "
+              f"({row['seeds']} seed{'' if row['seeds'] == 1 else 's'})")
 
 
 def cmd_viz(args) -> None:

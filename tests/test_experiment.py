@@ -164,6 +164,8 @@ def test_budgets_select_the_cells_that_run(tmp_path, capsys):
                  "--seeds", "1", "--agents", "dqn-state", "--budgets", "2", "--out",
                  str(out)]) == 0
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
+    summary = [line for line in capsys.readouterr().out.splitlines() if "episodes  success" in line]
+    assert len(summary) == 1 and summary[0].endswith("(1 seed)")
 
 
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
