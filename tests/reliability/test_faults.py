@@ -87,11 +87,14 @@ def test_experiment_killed_between_cells_resumes_to_the_same_results(tmp_path):
     assert not list((killed / "cells").glob(".*"))  # no half-written cell
     assert _cli(*argv, "--out", str(killed)).returncode == 0
 
-    def cells(folder):
-        return {p.name: {k: v for k, v in json.loads(p.read_text()).items()
-                         if k != "wall_seconds"} for p in (folder / "cells").glob("*.json")}
+    def cells(folder):  # a replay line names its own folder's model
+        return {p.name: {k: v.replace(str(folder), "OUT") if k == "replay" else v
+                         for k, v in json.loads(p.read_text()).items() if k != "wall_seconds"}
+                for p in (folder / "cells").glob("*.json")}
 
     assert cells(killed) == cells(straight)
+    assert sorted(p.name for p in (killed / "models").iterdir()) == \
+        sorted(p.name for p in (straight / "models").iterdir())
 
 
 def _mount_tmpfs(path: pathlib.Path, size: str) -> bool:
