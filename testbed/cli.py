@@ -17,6 +17,8 @@ import time
 
 import numpy as np
 
+from testbed import atomic
+
 EXAMPLES = """examples:
   testbed list
   testbed info
@@ -385,6 +387,10 @@ def cmd_run(args) -> None:
                            "(testbed train --snapshot-every)")
     # what a snapshot's agent writes is named after it, beside the final model's own files
     suffix = f"-{checkpoint.stem}" if args.checkpoint else ""
+    out_dir = pathlib.Path(args.out or args.model)
+    if out_dir.exists() and not out_dir.is_dir():
+        raise CommandError(f"--out {out_dir} is a file; name a folder for the preference, "
+                           "plots and run summary")
     reset_options = _env_kwargs(args.reset_option, "--reset-option") or None
     if args.video:
         from viz.video import check_video_path
@@ -430,7 +436,8 @@ def cmd_run(args) -> None:
                                "preference; pass --preference or --preference-kind first|spread")
         preference = agents.preference_from_demonstration(
             model, observations, actions, kind=args.preference_kind)
-        path = pathlib.Path(args.model) / f"preference{suffix}.json"
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"preference{suffix}.json"
         agents.save_preference(path, preference, metric, env_id=env_id,
                                kind=args.preference_kind, demonstration_steps=len(actions))
         print(f"preference from a {len(actions)}-step demonstration: {path}")
@@ -486,7 +493,7 @@ def cmd_run(args) -> None:
 
                 stem = "first-decision" if steps == 0 else f"decision-step{steps}"
                 bars = policy_bars(agent.last_plan, labels,
-                                   pathlib.Path(args.model) / f"{stem}-rho{args.rho:g}{suffix}.png",
+                                   out_dir / f"{stem}-rho{args.rho:g}{suffix}.png",
                                    f"{name}, K={args.K} D={args.D} N={args.N} "
                                    f"rho={args.rho:g}")
                 print(f"wrote {bars}")
@@ -525,8 +532,9 @@ def cmd_run(args) -> None:
                "planner": dataclasses_asdict(config),
                "risk_metric": "latent" if metric is None else "whitened",
                "first_belief": args.first_belief, "seed": args.seed, "results": results}
-    out = pathlib.Path(args.summary or pathlib.Path(args.model) / f"run-summary{suffix}.json")
-    out.write_text(json.dumps(summary, indent=1))
+    out = pathlib.Path(args.summary or out_dir / f"run-summary{suffix}.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    atomic.write_text(out, json.dumps(summary, indent=1))
     print(f"success rate {summary['success_rate']:.2f}, mean return {summary['mean_return']:.1f}, "
           f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
     if args.video:
@@ -860,7 +868,10 @@ def build_parser() -> argparse.ArgumentParser:
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--explain-at", type=_step_list, metavar="STEPS",
                      help="the same table at these steps of episode 0, e.g. 0,40,120")
-    sub.add_argument("--summary", help="summary JSON (default RUN/run-summary.json)")
+    sub.add_argument("--out", metavar="DIR",
+                     help="folder for the preference, decision plots and run summary "
+                          "(default: the model's folder)")
+    sub.add_argument("--summary", help="summary JSON (default OUT/run-summary.json)")
     sub.add_argument("--max-steps", type=_positive, help="episode limit (default: the id's own)")
     sub.add_argument("--reset-option", action="append", metavar="KEY=VALUE",
                      help="passed to env.reset(options=...), e.g. position=-0.5 (repeatable)")

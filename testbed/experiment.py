@@ -354,7 +354,8 @@ def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path) -> str:
     """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
-    did: its planner, preference and episode seeds (the planner's own draws differ)."""
+    did: its planner, preference and episode seeds (the planner's own draws differ). What it
+    writes goes to ``runs/replay/<cell>``, not beside the kept model."""
     planner = protocol.active_inference[cell.agent].planner
     flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
     tree = " ".join(f"--{flag} {planner[field]}" for flag, field in flags.items())
@@ -362,7 +363,8 @@ def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path) -> str:
     with contextlib.suppress(ValueError):  # a folder under the working one reads shorter
         model = model.relative_to(pathlib.Path.cwd())
     return (f"testbed run {TASKS[cell.task]} --model {model} --preference {model / PREFERENCE} "
-            f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED}{limit}")
+            f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED}{limit} "
+            f"--out runs/replay/{cell.name}")
 
 
 def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None) -> dict:

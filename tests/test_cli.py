@@ -199,6 +199,17 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
                  str(plain), "--risk-metric", "whitened"]) == 2
     assert "holds no risk metric" in capsys.readouterr().err
+    elsewhere = tmp_path / "elsewhere"  # --out: the run's own writes go there, the model's
+    before = sorted(p.name for p in run.iterdir())  # folder is left as it was
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "4", "--max-steps", "3", "--explain",
+                 "--out", str(elsewhere)]) == 0
+    assert sorted(p.name for p in run.iterdir()) == before
+    assert sorted(p.name for p in elsewhere.iterdir()) == [
+        "first-decision-rho0.1.png", "preference.json", "run-summary.json"]
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--out",
+                 str(elsewhere / "preference.json")]) == 2
+    assert "is a file" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
     assert "need a pixel model" in capsys.readouterr().err

@@ -1,5 +1,6 @@
 """The sample-efficiency experiment: every cell runs, results are stored, a rerun resumes."""
 
+import contextlib
 import csv
 import json
 import pathlib
@@ -40,9 +41,13 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     replay = shlex.split(before["replay"])
     assert replay[:2] == ["testbed", "run"] and str(kept) in replay
     capsys.readouterr()
-    assert main([*replay[1:], "--summary", str(tmp_path / "replay.json")]) == 0
-    replayed = json.loads((tmp_path / "replay.json").read_text())
+    with contextlib.chdir(tmp_path):  # the replay writes under runs/replay, not in the kept folder
+        assert main(replay[1:]) == 0
+    replayed = json.loads(
+        (tmp_path / "runs/replay/active-inference-1ep-seed0/run-summary.json").read_text())
     assert replayed["episodes"] == 2
+    assert sorted(p.name for p in kept.iterdir()) == sorted(
+        ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
