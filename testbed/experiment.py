@@ -49,6 +49,9 @@ class ActiveInferenceArm:
     absorbing: int = 0  # TrainConfig.absorbing: steps a terminated episode is held at its end
     overshooting: int = 0  # TrainConfig.overshooting: open-loop horizon of the extra term
     risk_metric: str = "latent"  # or "whitened" over the cell's own training data
+    #: an arm that plans differently with another arm's model: trained the same way, or that
+    #: arm's kept model (same budget and seed) when the experiment folder has it
+    model_of: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -72,17 +75,22 @@ RACING_DQN = {"learning_rate": 1e-4, "gamma": 0.99, "buffer_size": 20_000, "lear
               "optimize_memory_usage": False}
 
 MOUNTAIN_CAR_PLANNER = {"horizon": 30, "depth": 3, "samples": 100, "rho": 0.1}
-#: the mountain car's two active-inference arms: the paper's, and the absorbing goal, observation
-#: overshooting and a whitened risk on a finer tree, which leave the valley from rest
+PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon": 15, "depth": 6},
+                              absorbing=50, overshooting=30, risk_metric="whitened")
+#: the mountain car's active-inference arms: the paper's; the absorbing goal, observation
+#: overshooting and a whitened risk on a finer tree, which leave the valley from rest; and the
+#: same models planning 120 steps ahead, past the ~95-step swing from rest (README, "Why seeds
+#: fail")
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
-    "active-inference-plus": ActiveInferenceArm(
-        "cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon": 15, "depth": 6}, absorbing=50,
-        overshooting=30, risk_metric="whitened"),
+    "active-inference-plus": PLUS_ARM,
+    "active-inference-plus-long": dataclasses.replace(
+        PLUS_ARM, planner={**PLUS_ARM.planner, "horizon": 20}, model_of="active-inference-plus"),
 }
 MOUNTAIN_CAR_SMOKE_ARMS = {
     name: dataclasses.replace(arm, train_preset="debug", train_steps=None,
-                              planner={"horizon": 3, "depth": 2, "samples": 8, "rho": 0.1},
+                              planner={"horizon": 4 if arm.model_of else 3, "depth": 2,
+                                       "samples": 8, "rho": 0.1},
                               absorbing=min(arm.absorbing, 5),
                               overshooting=min(arm.overshooting, 3))
     for name, arm in MOUNTAIN_CAR_ARMS.items()}
@@ -204,9 +212,11 @@ def run_dqn(cell: Cell, protocol: Protocol) -> dict:
     return result
 
 
-def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> dict:
+def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
+                         reused: dict | None = None) -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
-    build the preference from a demonstration, act."""
+    build the preference from a demonstration, act. ``reused``, the kept model of the cell
+    ``arm.model_of`` names (file name -> base64), replaces the recording and training."""
     import torch
 
     import tasks
@@ -217,36 +227,52 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path) -> 
 
     torch.set_num_threads(1)
     env_id = TASKS[cell.task]
-    policy = "expert" if cell.task == "racing" else "switching"
-    data = work / "data"
-    datasets.generate(data, datasets.GenerationRequest(
-        env_id, cell.budget, policy, cell.seed, max_steps=protocol.max_steps), workers=1)
     env = _make_env(cell, protocol)
-    import minari
-
-    space = minari.MinariDataset(data).observation_space
     arm = protocol.active_inference[cell.agent]
-    model_config, train_config = trainer.preset(arm.train_preset, space)
-    if arm.train_steps:
-        train_config.steps = arm.train_steps
-    train_config.seed = cell.seed
-    train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
-    trainer.train(data, work / "model", model_config, train_config, cache_root=work / "cache")
-    training = training_summary(work / "model" / trainer.METRICS)
-    model = trainer.load_model(work / "model", env.observation_space, env.action_space)
+    folder = work / "model"
+    if reused:
+        folder.mkdir()
+        for name, data in reused.items():
+            (folder / name).write_bytes(base64.b64decode(data))
+    else:
+        data = work / "data"
+        policy = "expert" if cell.task == "racing" else "switching"
+        datasets.generate(data, datasets.GenerationRequest(
+            env_id, cell.budget, policy, cell.seed, max_steps=protocol.max_steps), workers=1)
+        import minari
+
+        space = minari.MinariDataset(data).observation_space
+        model_config, train_config = trainer.preset(arm.train_preset, space)
+        if arm.train_steps:
+            train_config.steps = arm.train_steps
+        train_config.seed = cell.seed
+        train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
+        trainer.train(data, folder, model_config, train_config, cache_root=work / "cache")
+    training = training_summary(folder / trainer.METRICS)
+    model = trainer.load_model(folder, env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
-    kind = "first" if cell.task == "racing" else "end"
-    preference = agents.preference_from_demonstration(model, observations, actions, kind=kind)
-    metric = agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened" else None
-    agents.save_preference(work / "model" / PREFERENCE, preference, metric, env_id=env_id,
-                           kind=kind, demonstration_steps=len(actions))
+    if reused:  # the preference and whitening the model's own cell built
+        preference = agents.load_preference(folder / PREFERENCE, model.state_dim)
+        metric = agents.load_risk_metric(folder / PREFERENCE, model.state_dim)
+    else:
+        kind = "first" if cell.task == "racing" else "end"
+        preference = agents.preference_from_demonstration(model, observations, actions,
+                                                          kind=kind)
+        metric = (agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened"
+                  else None)
+        agents.save_preference(folder / PREFERENCE, preference, metric, env_id=env_id,
+                               kind=kind, demonstration_steps=len(actions))
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
-    kept = {name: base64.b64encode((work / "model" / name).read_bytes()).decode()
-            for name in KEPT_MODEL_FILES}
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    return {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training,
-            "imagined_demonstration": demonstration, "model_files": kept}
+    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training,
+              "imagined_demonstration": demonstration}
+    if reused:  # the model is kept once, by its own cell
+        return {**result, "model_from": Cell(cell.task, arm.model_of, cell.budget,
+                                             cell.seed).name}
+    kept = {name: base64.b64encode((folder / name).read_bytes()).decode()
+            for name in KEPT_MODEL_FILES}
+    return {**result, "model_files": kept}
 
 
 PREFERENCE = "preference.json"
@@ -327,13 +353,14 @@ def provenance() -> dict:
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
 
 
-def compute_cell(cell: Cell, protocol: Protocol) -> dict:
-    """Run one cell; returns its result (the cell's fields, its scores, its wall time)."""
+def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None) -> dict:
+    """Run one cell (with ``reused``, :func:`kept_source_model`'s files); returns its result
+    (the cell's fields, its scores, its wall time)."""
     started, made_by = time.perf_counter(), provenance()  # the code as it was at the start
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:
             with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
-                result = run_active_inference(cell, protocol, pathlib.Path(work))
+                result = run_active_inference(cell, protocol, pathlib.Path(work), reused)
         else:
             result = run_dqn(cell, protocol)
     return {**dataclasses.asdict(cell), **result,
@@ -350,6 +377,19 @@ def _cell_of(result: dict) -> Cell:
 
 def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
     return out / "models" / cell.name
+
+
+def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
+    """The kept model (file name -> base64) of the cell whose model ``cell``'s arm plans with
+    (``model_of``, same budget and seed), or None: no such arm, or not kept yet."""
+    arm = protocol.active_inference.get(cell.agent)
+    if arm is None or arm.model_of is None:
+        return None
+    folder = _model_folder(out, Cell(cell.task, arm.model_of, cell.budget, cell.seed))
+    if not all((folder / name).is_file() for name in KEPT_MODEL_FILES):
+        return None
+    return {name: base64.b64encode((folder / name).read_bytes()).decode()
+            for name in KEPT_MODEL_FILES}
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path) -> str:
@@ -373,7 +413,12 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     cell = _cell_of(result)
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
-    if kept:
+    if "model_from" in result:  # another cell's kept model, planning this cell's way
+        folder = out / "models" / result["model_from"]
+        result["model"] = str(folder.relative_to(out))
+        if protocol is not None:
+            result["replay"] = replay_command(cell, protocol, folder)
+    elif kept:
         folder = _model_folder(out, cell)
         folder.mkdir(parents=True, exist_ok=True)
         for name, data in kept.items():
@@ -389,20 +434,21 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
 
 def run_cell(cell: Cell, protocol: Protocol, out: pathlib.Path) -> dict:
     """Run one cell and store its result atomically; returns the result."""
-    return store_cell(compute_cell(cell, protocol), out, protocol)
+    return store_cell(compute_cell(cell, protocol, kept_source_model(out, cell, protocol)),
+                      out, protocol)
 
 
 class CellsFailed(RuntimeError):
     """Some cells raised; the others were stored. Each traceback is in ``OUT/failures``."""
 
 
-def _cell_job(cell, protocol):  # a top-level function for the process pool and Ray
+def _cell_job(cell, protocol, reused=None):  # a top-level function for the pool and Ray
     """The cell's result, or ``{"failed": traceback}``: one failing cell must not take down
     the cells running beside it on the pool or the cluster."""
     import tasks  # noqa: F401  (registers the ids in the worker)
 
     try:
-        return compute_cell(cell, protocol)
+        return compute_cell(cell, protocol, reused)
     except Exception:
         return _failed(cell, traceback.format_exc())
 
@@ -411,23 +457,25 @@ def _failed(cell: Cell, reason: str) -> dict:
     return {**dataclasses.asdict(cell), "failed": reason}
 
 
-def _worker_cell_job(cell, protocol):
+def _worker_cell_job(cell, protocol, reused=None):
     """:func:`_cell_job` in a pool or Ray worker, which exits once SIGTERM has unwound its
     cell (a pool worker would otherwise report the exit and go on to the next cell)."""
     try:
-        return _cell_job(cell, protocol)
+        return _cell_job(cell, protocol, reused)
     except SystemExit as stop:
         os._exit(stop.code if isinstance(stop.code, int) else 1)
 
 
 @contextlib.contextmanager
-def _pool_results(todo: list[Cell], protocol: Protocol, workers: int) -> Iterator[Iterator[dict]]:
+def _pool_results(todo: list[Cell], protocol: Protocol, workers: int,
+                  out: pathlib.Path) -> Iterator[Iterator[dict]]:
     """The cells' results from a local process pool, as they finish. If the caller stops
     early (SIGTERM, an error), the workers are terminated, each unwinding its own cell."""
     sys.stdout.flush()  # forked workers would write a copy of what is still buffered
     sys.stderr.flush()
     pool = ProcessPoolExecutor(workers)
-    futures = {pool.submit(_worker_cell_job, c, protocol): c for c in todo}
+    futures = {pool.submit(_worker_cell_job, c, protocol, kept_source_model(out, c, protocol)): c
+               for c in todo}
 
     def results():
         for future in as_completed(futures):
@@ -450,20 +498,22 @@ def _pool_results(todo: list[Cell], protocol: Protocol, workers: int) -> Iterato
 
 
 @contextlib.contextmanager
-def _results(todo: list[Cell], protocol: Protocol, workers: int,
-             ray_address: str | None) -> Iterator[Iterator[dict]]:
-    """Every cell's result (or failure), from Ray, a process pool or this process."""
+def _results(todo: list[Cell], protocol: Protocol, workers: int, ray_address: str | None,
+             out: pathlib.Path) -> Iterator[Iterator[dict]]:
+    """Every cell's result (or failure), from Ray, a process pool or this process. A cell
+    whose arm plans with another arm's model gets that model if it is kept by then: when the
+    cell is submitted (pool, Ray) or starts (this process)."""
     if ray_address is not None:  # results come back here, so nodes share no filesystem
-        jobs = [(c, protocol) for c in todo]
+        jobs = [(c, protocol, kept_source_model(out, c, protocol)) for c in todo]
         with contextlib.closing(ray_jobs.as_completed(
                 ray_address, _worker_cell_job, jobs,
                 on_error=lambda job, error: _failed(job[0], repr(error)))) as results:
             yield results
     elif workers > 1:
-        with _pool_results(todo, protocol, workers) as results:
+        with _pool_results(todo, protocol, workers, out) as results:
             yield results
     else:
-        yield (_cell_job(c, protocol) for c in todo)
+        yield (_cell_job(c, protocol, kept_source_model(out, c, protocol)) for c in todo)
 
 
 def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
@@ -520,7 +570,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}")
     failures = []
     try:
-        with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address) as finished:
+        with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out) as finished:
             for result in finished:
                 name = _cell_of(result).name
                 if "failed" in result:

@@ -20,7 +20,8 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
             "--seeds", "2", "--workers", "2", "--out", str(out)]
     assert main(argv) == 0
     cells = sorted((out / "cells").glob("*.json"))
-    agents = ("active-inference", "active-inference-plus", "dqn-state", "dqn-stack4")
+    agents = ("active-inference", "active-inference-plus", "active-inference-plus-long",
+              "dqn-state", "dqn-stack4")
     assert len(cells) == len(agents) * 2 * 2  # agents x budgets x seeds
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert {(r["agent"], r["budget"]) for r in rows} == {(a, b) for a in agents for b in ("1", "2")}
@@ -51,10 +52,34 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
-    assert "1 cell to run, 15 already done" in capsys.readouterr().out
+    assert "1 cell to run, 19 already done" in capsys.readouterr().out
     after = json.loads(aif.read_text())
     assert {k: v for k, v in after.items() if k != "wall_seconds"} == \
         {k: v for k, v in before.items() if k != "wall_seconds"}
+
+
+def test_an_arm_that_plans_with_another_arms_kept_model_does_not_train_again(
+        tmp_path, capsys, monkeypatch):
+    from training import trainer
+
+    out = tmp_path / "se"
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--budgets", "1", "--out", str(out)]
+    assert main([*base, "--agents", "active-inference-plus"]) == 0
+    source = json.loads((out / "cells" / "active-inference-plus-1ep-seed0.json").read_text())
+
+    def no_training(*args, **kwargs):
+        raise AssertionError("trained a model that is kept")
+
+    monkeypatch.setattr(trainer, "train", no_training)
+    assert main([*base, "--agents", "active-inference-plus-long"]) == 0
+    long = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed0.json").read_text())
+    assert long["model_from"] == "active-inference-plus-1ep-seed0"
+    assert long["model"] == source["model"] and long["training"] == source["training"]
+    assert sorted(p.name for p in (out / "models").iterdir()) == ["active-inference-plus-1ep-seed0"]
+    replay = shlex.split(long["replay"])  # the source's model, this arm's planner
+    assert replay[replay.index("--K") + 1] == "4" and str(out / source["model"]) in replay
+    assert replay[replay.index("--out") + 1] == "runs/replay/active-inference-plus-long-1ep-seed0"
 
 
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
