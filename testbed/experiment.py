@@ -379,14 +379,20 @@ def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
     return out / "models" / cell.name
 
 
-def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
-    """The kept model (file name -> base64) of the cell whose model ``cell``'s arm plans with
-    (``model_of``, same budget and seed), or None: no such arm, or not kept yet."""
+def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib.Path | None:
+    """The kept model folder of the cell whose model ``cell``'s arm plans with (``model_of``,
+    same budget and seed), or None: no such arm, or not kept yet."""
     arm = protocol.active_inference.get(cell.agent)
     if arm is None or arm.model_of is None:
         return None
     folder = _model_folder(out, Cell(cell.task, arm.model_of, cell.budget, cell.seed))
-    if not all((folder / name).is_file() for name in KEPT_MODEL_FILES):
+    return folder if all((folder / name).is_file() for name in KEPT_MODEL_FILES) else None
+
+
+def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
+    """:func:`_source_folder`'s files (name -> base64), which travel to any worker."""
+    folder = _source_folder(out, cell, protocol)
+    if folder is None:
         return None
     return {name: base64.b64encode((folder / name).read_bytes()).decode()
             for name in KEPT_MODEL_FILES}
@@ -564,8 +570,9 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     todo = [c for c in cells_for(task, protocol, seeds)
             if not _cell_path(out, c).is_file()
             and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)]
-    todo.sort(key=lambda c: (c.budget, c.seed, c.agent))  # small budgets first: a partial grid
-    # is a whole low-budget column
+    # small budgets first (a partial grid is a whole low-budget column), and in a budget the
+    # cells that only evaluate a kept model
+    todo.sort(key=lambda c: (c.budget, _source_folder(out, c, protocol) is None, c.seed, c.agent))
     done = sum(_cell_path(out, c).is_file() for c in cells_for(task, protocol, seeds))
     progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}")
     failures = []

@@ -60,26 +60,33 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
 
 def test_an_arm_that_plans_with_another_arms_kept_model_does_not_train_again(
         tmp_path, capsys, monkeypatch):
+    import shutil
+
     from training import trainer
 
     out = tmp_path / "se"
     base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
-            "--seeds", "1", "--budgets", "1", "--out", str(out)]
+            "--seeds", "2", "--budgets", "1", "--out", str(out)]
     assert main([*base, "--agents", "active-inference-plus"]) == 0
-    source = json.loads((out / "cells" / "active-inference-plus-1ep-seed0.json").read_text())
-
-    def no_training(*args, **kwargs):
-        raise AssertionError("trained a model that is kept")
-
-    monkeypatch.setattr(trainer, "train", no_training)
+    source = json.loads((out / "cells" / "active-inference-plus-1ep-seed1.json").read_text())
+    shutil.rmtree(out / "models" / "active-inference-plus-1ep-seed0")  # seed 0 must train
+    trained = []
+    train = trainer.train
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: trained.append(a) or train(*a, **k))
+    capsys.readouterr()
     assert main([*base, "--agents", "active-inference-plus-long"]) == 0
-    long = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed0.json").read_text())
-    assert long["model_from"] == "active-inference-plus-1ep-seed0"
-    assert long["model"] == source["model"] and long["training"] == source["training"]
-    assert sorted(p.name for p in (out / "models").iterdir()) == ["active-inference-plus-1ep-seed0"]
-    replay = shlex.split(long["replay"])  # the source's model, this arm's planner
+    done = [line.split()[1].rstrip(":") for line in capsys.readouterr().out.splitlines()
+            if line.startswith("done ")]
+    assert done == [f"active-inference-plus-long-1ep-seed{seed}" for seed in (1, 0)]
+    assert len(trained) == 1  # seed 0's; seed 1's model is kept, so it only plans
+    reused = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed1.json").read_text())
+    assert reused["model_from"] == "active-inference-plus-1ep-seed1"
+    assert reused["model"] == source["model"] and reused["training"] == source["training"]
+    replay = shlex.split(reused["replay"])  # the source's model, this arm's planner
     assert replay[replay.index("--K") + 1] == "4" and str(out / source["model"]) in replay
-    assert replay[replay.index("--out") + 1] == "runs/replay/active-inference-plus-long-1ep-seed0"
+    assert replay[replay.index("--out") + 1] == "runs/replay/active-inference-plus-long-1ep-seed1"
+    own = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed0.json").read_text())
+    assert "model_from" not in own and (out / own["model"] / "checkpoint.pt").is_file()
 
 
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
