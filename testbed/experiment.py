@@ -79,8 +79,8 @@ PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon":
                               absorbing=50, overshooting=30, risk_metric="whitened")
 #: the mountain car's active-inference arms: the paper's; the absorbing goal, observation
 #: overshooting and a whitened risk on a finer tree, which leave the valley from rest; and the
-#: same models planning 120 steps ahead, past the ~95-step swing from rest (README, "Why seeds
-#: fail")
+#: same models planning 120 steps ahead instead of 90, which rescued three failing seeds of six
+#: on four starts (README, "Why seeds fail")
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
     "active-inference-plus": PLUS_ARM,
