@@ -245,7 +245,7 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert main([*base, "--seeds", "3", "--report"]) == 0
     printed = capsys.readouterr().out
     row = f"| dqn-state | 2 | 0 | {cell['success_rate']:.2f} | {cell['success_rate']:.3f} |"
-    assert row in printed and "1 of 24 cells (4 arms x 2 budgets x 3 seeds)" in printed
+    assert row in printed and "1 of 30 cells (5 arms x 2 budgets x 3 seeds)" in printed
     assert row in (out / "results.md").read_text()  # rebuilt, and no cell was run
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
     reader_gone = subprocess.Popen(  # as ``testbed ... --report | head -0``
@@ -323,7 +323,7 @@ def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
     script = """
 import os, pathlib, sys, time
 from testbed import experiment
-def slow_cell(cell, protocol, work):
+def slow_cell(cell, protocol, work, reused=None):
     (work / "data").write_bytes(b"x" * 1000)
     os.write(1, f"{os.getpid()} {work}\\n".encode())  # one write: the workers share the pipe
     time.sleep(120)
