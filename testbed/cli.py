@@ -77,16 +77,24 @@ def _positive(text: str) -> int:
     return value
 
 
-def _step_list(text: str) -> tuple[int, ...]:
-    """``0,40,120`` -> (0, 40, 120): the steps of episode 0 that ``--explain-at`` prints."""
-    try:
-        steps = tuple(sorted({int(part) for part in text.split(",")}))
-    except ValueError:
-        steps = ()
-    if not steps or steps[0] < 0:
-        raise argparse.ArgumentTypeError(
-            f"expected step numbers >= 0 separated by commas, such as 0,40,120; got {text!r}")
-    return steps
+def _counts_from_zero(what: str, example: str):
+    """A parser of ``0,40,120`` -> (0, 40, 120), sorted and unique, for ``what``."""
+
+    def parse(text: str) -> tuple[int, ...]:
+        try:
+            values = tuple(sorted({int(part) for part in text.split(",")}))
+        except ValueError:
+            values = ()
+        if not values or values[0] < 0:
+            raise argparse.ArgumentTypeError(
+                f"expected {what} >= 0 separated by commas, such as {example}; got {text!r}")
+        return values
+
+    return parse
+
+
+_step_list = _counts_from_zero("step numbers", "0,40,120")  # of episode 0, for --explain-at
+_seed_list = _counts_from_zero("seeds", "2,3")  # of an experiment's grid, for --only-seeds
 
 
 def _horizon_list(text: str) -> tuple[int, ...]:
@@ -612,7 +620,7 @@ def cmd_experiment(args) -> None:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
-                       budgets=args.budgets,
+                       budgets=args.budgets, only_seeds=args.only_seeds,
                        progress=lambda line: print(line, flush=True))  # a log shows each cell
     except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
@@ -901,6 +909,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
     sub.add_argument("--budgets", type=_budgets, metavar="N[,N...]",
                      help="run only these budgets (episodes), e.g. 100")
+    sub.add_argument("--only-seeds", type=_seed_list, metavar="S[,S...]",
+                     help="run only these of the grid's seeds 0 to --seeds - 1, e.g. 2,3 (to "
+                          "retry one, or to spread the seeds over machines)")
     sub.add_argument("--report", action="store_true",
                      help="run nothing: rebuild the tables and figure from the finished cells "
                           "and print every cell's success as a markdown table")

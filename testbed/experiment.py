@@ -544,11 +544,11 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
 
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
-        progress=print, agents: list[str] | None = None,
-        budgets: list[int] | None = None) -> list[dict]:
-    """Run every missing cell (of ``agents`` and ``budgets`` only, if given), then write the
-    tables and the figure; returns all results. Two runs may share ``out``: cells are
-    written atomically."""
+        progress=print, agents: list[str] | None = None, budgets: list[int] | None = None,
+        only_seeds: list[int] | None = None) -> list[dict]:
+    """Run every missing cell (of ``agents``, ``budgets`` and ``only_seeds`` only, if given),
+    then write the tables and the figure; returns all results. Two runs may share ``out``:
+    cells are written atomically."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -560,6 +560,10 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     if unknown_budgets:
         raise ValueError(f"unknown budgets {sorted(unknown_budgets)}; {task} {preset} has "
                          f"{list(protocol.budgets)}")
+    unknown_seeds = set(only_seeds or ()) - set(range(seeds))
+    if unknown_seeds:
+        raise ValueError(f"unknown seeds {sorted(unknown_seeds)}; --seeds {seeds} has seeds "
+                         f"{_seed_ranges(range(seeds))} (raise --seeds for more)")
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
@@ -569,7 +573,8 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
             if not _cell_path(out, c).is_file()
-            and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)]
+            and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)
+            and (not only_seeds or c.seed in only_seeds)]
     # small budgets first (a partial grid is a whole low-budget column), and in a budget the
     # cells that only evaluate a kept model
     todo.sort(key=lambda c: (c.budget, _source_folder(out, c, protocol) is None, c.seed, c.agent))

@@ -189,7 +189,12 @@ def test_unknown_agents_or_budgets_are_refused_before_the_folder_is_made(tmp_pat
     assert main([*base, "--budgets", "1,5"]) == 2
     assert "unknown budgets [5]; mountain-car smoke has [1, 2]" in capsys.readouterr().err
     assert main([*base, "--agents", "dqn-cnn"]) == 2
+    assert main([*base, "--only-seeds", "0,1"]) == 2
+    assert "unknown seeds [1]; --seeds 1 has seeds 0 (raise" in capsys.readouterr().err
     assert not out.exists()
+    with pytest.raises(SystemExit):
+        main([*base, "--only-seeds", "-1"])
+    assert "expected seeds >= 0 separated by commas" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main([*base, "--budgets", "ten"])
     assert "expected comma-separated episode counts" in capsys.readouterr().err
@@ -203,6 +208,11 @@ def test_budgets_select_the_cells_that_run(tmp_path, capsys):
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
     summary = [line for line in capsys.readouterr().out.splitlines() if "episodes  success" in line]
     assert len(summary) == 1 and summary[0].endswith("(1 seed)")
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+                 "--seeds", "3", "--only-seeds", "2", "--agents", "dqn-state", "--budgets", "2",
+                 "--out", str(out)]) == 0  # seed 1 is left for another run
+    assert sorted(p.name for p in (out / "cells").glob("*.json")) == [
+        "dqn-state-2ep-seed0.json", "dqn-state-2ep-seed2.json"]
 
 
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
