@@ -626,9 +626,10 @@ def cmd_experiment(args) -> None:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
     print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")
-    for row in experiment.summarise(
-            json.loads((out / "results.json").read_text())["cells"]):
-        print(f"{row['agent']:<21} {row['budget']:>6} episodes  success "
+    rows = experiment.summarise(json.loads((out / "results.json").read_text())["cells"])
+    width = max((len(row["agent"]) for row in rows), default=0)
+    for row in rows:
+        print(f"{row['agent']:<{width}} {row['budget']:>6} episodes  success "
               f"{row['success_mean']:.2f} +- {row['success_std']:.2f}  return "
               f"{row['return_mean']:.1f} +- {row['return_std']:.1f}  "
               f"({row['seeds']} seed{'' if row['seeds'] == 1 else 's'})")
