@@ -220,52 +220,31 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     import torch
 
     import tasks
-    from testbed import datasets
     from training import agent as agents
     from training import evaluation, trainer
     from training.planner import PlannerConfig
 
     torch.set_num_threads(1)
-    env_id = TASKS[cell.task]
     env = _make_env(cell, protocol)
     arm = protocol.active_inference[cell.agent]
     folder = work / "model"
     if reused:
-        folder.mkdir()
-        for name, data in reused.items():
-            (folder / name).write_bytes(base64.b64decode(data))
+        _unpack_model(reused, folder)
     else:
-        data = work / "data"
-        policy = "expert" if cell.task == "racing" else "switching"
-        datasets.generate(data, datasets.GenerationRequest(
-            env_id, cell.budget, policy, cell.seed, max_steps=protocol.max_steps), workers=1)
-        import minari
-
-        space = minari.MinariDataset(data).observation_space
-        model_config, train_config = trainer.preset(arm.train_preset, space)
-        if arm.train_steps:
-            train_config.steps = arm.train_steps
-        train_config.seed = cell.seed
-        train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
-        trainer.train(data, folder, model_config, train_config, cache_root=work / "cache")
-    training = training_summary(folder / trainer.METRICS)
+        _train_cell_model(cell, protocol, work, folder)
     model = trainer.load_model(folder, env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     if reused:  # the preference and whitening the model's own cell built
         preference = agents.load_preference(folder / PREFERENCE, model.state_dim)
         metric = agents.load_risk_metric(folder / PREFERENCE, model.state_dim)
     else:
-        kind = "first" if cell.task == "racing" else "end"
-        preference = agents.preference_from_demonstration(model, observations, actions,
-                                                          kind=kind)
-        metric = (agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened"
-                  else None)
-        agents.save_preference(folder / PREFERENCE, preference, metric, env_id=env_id,
-                               kind=kind, demonstration_steps=len(actions))
+        preference, metric = _build_preference(cell, arm, model, observations, actions,
+                                               work / "data", folder / PREFERENCE)
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes), "training": training,
+    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes),
+              "training": training_summary(folder / trainer.METRICS),
               "imagined_demonstration": demonstration}
     if reused:  # the model is kept once, by its own cell
         return {**result, "model_from": Cell(cell.task, arm.model_of, cell.budget,
@@ -273,6 +252,52 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     kept = {name: base64.b64encode((folder / name).read_bytes()).decode()
             for name in KEPT_MODEL_FILES}
     return {**result, "model_files": kept}
+
+
+def _unpack_model(files: dict, folder: pathlib.Path) -> None:
+    """Write a kept model (file name -> base64, as :func:`kept_source_model` gives it)."""
+    folder.mkdir()
+    for name, data in files.items():
+        (folder / name).write_bytes(base64.b64decode(data))
+
+
+def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
+                      folder: pathlib.Path) -> None:
+    """Record the cell's ``budget`` episodes under ``work/data`` and train its arm's model
+    into ``folder``."""
+    import minari
+
+    from testbed import datasets
+    from training import trainer
+
+    arm = protocol.active_inference[cell.agent]
+    data = work / "data"
+    policy = "expert" if cell.task == "racing" else "switching"
+    datasets.generate(data, datasets.GenerationRequest(
+        TASKS[cell.task], cell.budget, policy, cell.seed, max_steps=protocol.max_steps),
+        workers=1)
+    space = minari.MinariDataset(data).observation_space
+    model_config, train_config = trainer.preset(arm.train_preset, space)
+    if arm.train_steps:
+        train_config.steps = arm.train_steps
+    train_config.seed = cell.seed
+    train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
+    trainer.train(data, folder, model_config, train_config, cache_root=work / "cache")
+
+
+def _build_preference(cell: Cell, arm: ActiveInferenceArm, model, observations, actions,
+                      data: pathlib.Path, path: pathlib.Path):
+    """The arm's preference from the demonstration (its first state for racing, its end
+    otherwise) and risk metric, saved at ``path`` beside the model; returns both."""
+    from training import agent as agents
+
+    kind = "first" if cell.task == "racing" else "end"
+    preference = agents.preference_from_demonstration(model, observations, actions, kind=kind)
+    metric = (agents.whitening_from_dataset(model, data) if arm.risk_metric == "whitened"
+              else None)
+    agents.save_preference(path, preference, metric, env_id=TASKS[cell.task], kind=kind,
+                           demonstration_steps=len(actions))
+    return preference, metric
 
 
 PREFERENCE = "preference.json"
