@@ -1,0 +1,84 @@
+"""Copy the mountain-car experiment's committed results into README.md and results/README.md.
+
+Run after `testbed experiment sample-efficiency ... --report` has rebuilt `results.md` and
+`results.json`: it replaces the per-cell table in results/README.md, the summary between the
+`<!-- sample-efficiency summary -->` markers in README.md, and both "N of 200" cell counts.
+The prose around them (what each new cell showed) is still written by hand.
+"""
+
+import json
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+GRID = ROOT / "results" / "sample-efficiency-mountain-car"
+BUDGETS = (10, 100, 1000, 10000)
+AGENTS = (
+    "active-inference",
+    "active-inference-plus",
+    "active-inference-plus-long",
+    "dqn-state",
+    "dqn-stack4",
+)
+MARKER_START = "<!-- sample-efficiency summary -->"
+MARKER_END = "<!-- /sample-efficiency summary -->"
+
+
+def cell_table() -> str:
+    """The per-cell markdown table `--report` wrote, without a trailing newline."""
+    return (GRID / "results.md").read_text().strip()
+
+
+def summary_table() -> str:
+    """Mean success +- std over seeds, one row per arm, one column per budget, with wall hours."""
+    rows = json.loads((GRID / "results.json").read_text())["summary"]
+    summary = {(row["agent"], row["budget"]): row for row in rows}
+    hours = defaultdict(float)
+    for path in (GRID / "cells").glob("*.json"):
+        cell = json.loads(path.read_text())
+        hours[cell["agent"]] += cell["wall_seconds"] / 3600
+    header = "| agent | " + " | ".join(f"{b:,} ep" for b in BUDGETS) + " | cell hours |"
+    lines = [header, "| --- |" + " ---: |" * (len(BUDGETS) + 1)]
+    for agent in AGENTS:
+        entries = []
+        for budget in BUDGETS:
+            row = summary.get((agent, budget))
+            if row is None:
+                entries.append("not run")
+            else:
+                mean, std = row["success_mean"], row["success_std"]
+                entries.append(f"{mean:.2f} +- {std:.2f} ({row['seeds']})")
+        lines.append(f"| `{agent}` | " + " | ".join(entries) + f" | {hours[agent]:.1f} |")
+    return "\n".join(lines)
+
+
+def replace_between(text: str, start: str, end: str, body: str, where: Path) -> str:
+    """Replace what lies between two marker lines; refuse if the markers are missing."""
+    pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
+    if not pattern.search(text):
+        sys.exit(f"{where}: markers {start!r} and {end!r} not found; put them around the table")
+    return pattern.sub(lambda _: f"{start}\n{body}\n{end}", text)
+
+
+def main() -> None:
+    cells = len(list((GRID / "cells").glob("*.json")))
+    results_readme = ROOT / "results" / "README.md"
+    text = results_readme.read_text()
+    table = re.compile(r"^\| agent \| budget.*?(?=\n\n)", re.S | re.M)
+    if not table.search(text):
+        sys.exit(f"{results_readme}: no table starting with '| agent | budget' to replace")
+    text = table.sub(lambda _: cell_table(), text, count=1)
+    text = re.sub(r"\d+ of 200 cells", f"{cells} of 200 cells", text)
+    results_readme.write_text(text)
+
+    readme = ROOT / "README.md"
+    text = replace_between(readme.read_text(), MARKER_START, MARKER_END, summary_table(), readme)
+    text = re.sub(r"\d+ of 200 mountain-car cells", f"{cells} of 200 mountain-car cells", text)
+    readme.write_text(text)
+    print(f"{cells} of 200 mountain-car cells; README.md and results/README.md updated")
+
+
+if __name__ == "__main__":
+    main()
