@@ -12,16 +12,11 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
+from testbed.experiment import PROTOCOLS
+
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
-BUDGETS = (10, 100, 1000, 10000)
-AGENTS = (
-    "active-inference",
-    "active-inference-plus",
-    "active-inference-plus-long",
-    "dqn-state",
-    "dqn-stack4",
-)
+PROTOCOL = PROTOCOLS[("mountain-car", "paper")]
 MARKER_START = "<!-- sample-efficiency summary -->"
 MARKER_END = "<!-- /sample-efficiency summary -->"
 
@@ -39,11 +34,11 @@ def summary_table() -> str:
     for path in (GRID / "cells").glob("*.json"):
         cell = json.loads(path.read_text())
         hours[cell["agent"]] += cell["wall_seconds"] / 3600
-    header = "| agent | " + " | ".join(f"{b:,} ep" for b in BUDGETS) + " | cell hours |"
-    lines = [header, "| --- |" + " ---: |" * (len(BUDGETS) + 1)]
-    for agent in AGENTS:
+    header = "| agent | " + " | ".join(f"{b:,} ep" for b in PROTOCOL.budgets) + " | cell hours |"
+    lines = [header, "| --- |" + " ---: |" * (len(PROTOCOL.budgets) + 1)]
+    for agent in PROTOCOL.agents:
         entries = []
-        for budget in BUDGETS:
+        for budget in PROTOCOL.budgets:
             row = summary.get((agent, budget))
             if row is None:
                 entries.append("not run")
