@@ -621,7 +621,8 @@ def cmd_experiment(args) -> None:
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
                        budgets=args.budgets, only_seeds=args.only_seeds,
-                       progress=lambda line: print(line, flush=True))  # a log shows each cell
+                       progress=lambda line: print(line, flush=True),  # a log shows each cell
+                       phases=not args.quiet)
     except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
@@ -916,6 +917,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--report", action="store_true",
                      help="run nothing: rebuild the tables and figure from the finished cells "
                           "and print every cell's success as a markdown table")
+    sub.add_argument("--quiet", action="store_true",
+                     help="print only each finished cell, not each cell's phases and its "
+                          "evaluation's progress")
     sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",

@@ -146,9 +146,12 @@ def _make_env(cell: Cell, protocol: Protocol):
 EVALUATION_SEED = 1_000_000  # episode i of every evaluation resets with seed EVALUATION_SEED + i
 
 
-def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED) -> dict:
-    """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions."""
+def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
+              say=None) -> dict:
+    """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions.
+    ``say`` (a callable, optional) hears how far it is every tenth of the episodes."""
     successes, returns, steps = [], [], []
+    started, every = time.perf_counter(), max(1, episodes // 10)
     for index in range(episodes):
         observation, _ = env.reset(seed=base_seed + index)
         reset = getattr(act, "reset", None)
@@ -164,8 +167,25 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED) -> dict
         successes.append(bool(info.get("success", terminated)))
         returns.append(total)
         steps.append(count)
+        if say and (index + 1) % every == 0 and index + 1 < episodes:
+            say(_evaluation_progress(index + 1, episodes, np.mean(successes),
+                                     time.perf_counter() - started))
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
             "mean_steps": float(np.mean(steps))}
+
+
+def _evaluation_progress(done: int, episodes: int, success: float, seconds: float) -> str:
+    each = seconds / done
+    return (f"evaluated {done} of {episodes} episodes, success {success:.2f} so far, "
+            f"{each:.1f} s an episode, about {_duration(each * (episodes - done))} left")
+
+
+def _episodes(count: int) -> str:
+    return f"{count} episode{'' if count == 1 else 's'}"
+
+
+def _duration(seconds: float) -> str:
+    return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
 
 
 class _EpsilonOverEpisodes:
@@ -186,7 +206,7 @@ class _EpsilonOverEpisodes:
         return Callback()
 
 
-def run_dqn(cell: Cell, protocol: Protocol) -> dict:
+def run_dqn(cell: Cell, protocol: Protocol, say=None) -> dict:
     import torch
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
@@ -205,15 +225,20 @@ def run_dqn(cell: Cell, protocol: Protocol) -> dict:
     # SB3's default logger makes an empty SB3-<time> folder in the temp dir per learn() call
     model.set_logger(Logger(folder=None, output_formats=[]))
     limit = env.spec.max_episode_steps or 1000
+    say = say or (lambda line: None)
+    say(f"training {policy} DQN for {_episodes(cell.budget)}")
+    started = time.perf_counter()
     model.learn(total_timesteps=cell.budget * limit + 1, callback=CallbackList(callbacks))
+    say(f"trained {model.num_timesteps} steps in {_duration(time.perf_counter() - started)}; "
+        f"evaluating {protocol.evaluation_episodes} episodes")
     result = _evaluate(env, lambda o: int(model.predict(o, deterministic=True)[0]),
-                       protocol.evaluation_episodes)
+                       protocol.evaluation_episodes, say=say)
     result["train_steps"] = int(model.num_timesteps)
     return result
 
 
 def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
-                         reused: dict | None = None) -> dict:
+                         reused: dict | None = None, say=None) -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
     build the preference from a demonstration, act. ``reused``, the kept model of the cell
     ``arm.model_of`` names (file name -> base64), replaces the recording and training."""
@@ -228,10 +253,13 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     env = _make_env(cell, protocol)
     arm = protocol.active_inference[cell.agent]
     folder = work / "model"
+    say = say or (lambda line: None)
     if reused:
+        source = Cell(cell.task, arm.model_of, cell.budget, cell.seed).name
+        say(f"planning with the model {source} kept")
         _unpack_model(reused, folder)
     else:
-        _train_cell_model(cell, protocol, work, folder)
+        _train_cell_model(cell, protocol, work, folder, say)
     model = trainer.load_model(folder, env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     if reused:  # the preference and whitening the model's own cell built
@@ -243,7 +271,9 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
                                         PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes),
+    say(f"evaluating {protocol.evaluation_episodes} episodes (K={arm.planner['horizon']}, "
+        f"D={arm.planner['depth']}, N={arm.planner['samples']})")
+    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes, say=say),
               "training": training_summary(folder / trainer.METRICS),
               "imagined_demonstration": demonstration}
     if reused:  # the model is kept once, by its own cell
@@ -262,7 +292,7 @@ def _unpack_model(files: dict, folder: pathlib.Path) -> None:
 
 
 def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
-                      folder: pathlib.Path) -> None:
+                      folder: pathlib.Path, say) -> None:
     """Record the cell's ``budget`` episodes under ``work/data`` and train its arm's model
     into ``folder``."""
     import minari
@@ -273,6 +303,7 @@ def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
     arm = protocol.active_inference[cell.agent]
     data = work / "data"
     policy = "expert" if cell.task == "racing" else "switching"
+    say(f"recording {_episodes(cell.budget)} of the {policy} policy")
     datasets.generate(data, datasets.GenerationRequest(
         TASKS[cell.task], cell.budget, policy, cell.seed, max_steps=protocol.max_steps),
         workers=1)
@@ -282,7 +313,10 @@ def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
         train_config.steps = arm.train_steps
     train_config.seed = cell.seed
     train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
+    say(f"training the model for {train_config.steps} steps")
+    started = time.perf_counter()
     trainer.train(data, folder, model_config, train_config, cache_root=work / "cache")
+    say(f"trained in {_duration(time.perf_counter() - started)}")
 
 
 def _build_preference(cell: Cell, arm: ActiveInferenceArm, model, observations, actions,
@@ -378,18 +412,26 @@ def provenance() -> dict:
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
 
 
-def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None) -> dict:
+def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
+                 phases: bool = False) -> dict:
     """Run one cell (with ``reused``, :func:`kept_source_model`'s files); returns its result
-    (the cell's fields, its scores, its wall time)."""
+    (the cell's fields, its scores, its wall time). ``phases``: print each phase and the
+    evaluation's progress, timed and named by the cell (a log of hour-long cells shows
+    where each one is, from a pool or Ray worker as well)."""
     started, made_by = time.perf_counter(), provenance()  # the code as it was at the start
+    say = functools.partial(_print_phase, cell) if phases else None
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:
             with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
-                result = run_active_inference(cell, protocol, pathlib.Path(work), reused)
+                result = run_active_inference(cell, protocol, pathlib.Path(work), reused, say)
         else:
-            result = run_dqn(cell, protocol)
+            result = run_dqn(cell, protocol, say)
     return {**dataclasses.asdict(cell), **result,
             "wall_seconds": round(time.perf_counter() - started, 1), "provenance": made_by}
+
+
+def _print_phase(cell: Cell, text: str) -> None:
+    print(f"{time.strftime('%H:%M:%S')} {cell.name}: {text}", flush=True)
 
 
 def _cell_path(out: pathlib.Path, cell: Cell) -> pathlib.Path:
@@ -473,13 +515,13 @@ class CellsFailed(RuntimeError):
     """Some cells raised; the others were stored. Each traceback is in ``OUT/failures``."""
 
 
-def _cell_job(cell, protocol, reused=None):  # a top-level function for the pool and Ray
+def _cell_job(cell, protocol, reused=None, phases=False):  # top-level: for the pool and Ray
     """The cell's result, or ``{"failed": traceback}``: one failing cell must not take down
     the cells running beside it on the pool or the cluster."""
     import tasks  # noqa: F401  (registers the ids in the worker)
 
     try:
-        return compute_cell(cell, protocol, reused)
+        return compute_cell(cell, protocol, reused, phases)
     except Exception:
         return _failed(cell, traceback.format_exc())
 
@@ -488,25 +530,25 @@ def _failed(cell: Cell, reason: str) -> dict:
     return {**dataclasses.asdict(cell), "failed": reason}
 
 
-def _worker_cell_job(cell, protocol, reused=None):
+def _worker_cell_job(cell, protocol, reused=None, phases=False):
     """:func:`_cell_job` in a pool or Ray worker, which exits once SIGTERM has unwound its
     cell (a pool worker would otherwise report the exit and go on to the next cell)."""
     try:
-        return _cell_job(cell, protocol, reused)
+        return _cell_job(cell, protocol, reused, phases)
     except SystemExit as stop:
         os._exit(stop.code if isinstance(stop.code, int) else 1)
 
 
 @contextlib.contextmanager
-def _pool_results(todo: list[Cell], protocol: Protocol, workers: int,
-                  out: pathlib.Path) -> Iterator[Iterator[dict]]:
+def _pool_results(todo: list[Cell], protocol: Protocol, workers: int, out: pathlib.Path,
+                  phases: bool) -> Iterator[Iterator[dict]]:
     """The cells' results from a local process pool, as they finish. If the caller stops
     early (SIGTERM, an error), the workers are terminated, each unwinding its own cell."""
     sys.stdout.flush()  # forked workers would write a copy of what is still buffered
     sys.stderr.flush()
     pool = ProcessPoolExecutor(workers)
-    futures = {pool.submit(_worker_cell_job, c, protocol, kept_source_model(out, c, protocol)): c
-               for c in todo}
+    futures = {pool.submit(_worker_cell_job, c, protocol, kept_source_model(out, c, protocol),
+                           phases): c for c in todo}
 
     def results():
         for future in as_completed(futures):
@@ -530,21 +572,22 @@ def _pool_results(todo: list[Cell], protocol: Protocol, workers: int,
 
 @contextlib.contextmanager
 def _results(todo: list[Cell], protocol: Protocol, workers: int, ray_address: str | None,
-             out: pathlib.Path) -> Iterator[Iterator[dict]]:
+             out: pathlib.Path, phases: bool = False) -> Iterator[Iterator[dict]]:
     """Every cell's result (or failure), from Ray, a process pool or this process. A cell
     whose arm plans with another arm's model gets that model if it is kept by then: when the
     cell is submitted (pool, Ray) or starts (this process)."""
     if ray_address is not None:  # results come back here, so nodes share no filesystem
-        jobs = [(c, protocol, kept_source_model(out, c, protocol)) for c in todo]
+        jobs = [(c, protocol, kept_source_model(out, c, protocol), phases) for c in todo]
         with contextlib.closing(ray_jobs.as_completed(
                 ray_address, _worker_cell_job, jobs,
                 on_error=lambda job, error: _failed(job[0], repr(error)))) as results:
             yield results
     elif workers > 1:
-        with _pool_results(todo, protocol, workers, out) as results:
+        with _pool_results(todo, protocol, workers, out, phases) as results:
             yield results
     else:
-        yield (_cell_job(c, protocol, kept_source_model(out, c, protocol)) for c in todo)
+        yield (_cell_job(c, protocol, kept_source_model(out, c, protocol), phases)
+               for c in todo)
 
 
 def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
@@ -570,10 +613,11 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
         progress=print, agents: list[str] | None = None, budgets: list[int] | None = None,
-        only_seeds: list[int] | None = None) -> list[dict]:
+        only_seeds: list[int] | None = None, phases: bool = False) -> list[dict]:
     """Run every missing cell (of ``agents``, ``budgets`` and ``only_seeds`` only, if given),
     then write the tables and the figure; returns all results. Two runs may share ``out``:
-    cells are written atomically."""
+    cells are written atomically. ``phases``: each cell prints its phases (see
+    :func:`compute_cell`)."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -607,7 +651,8 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}")
     failures = []
     try:
-        with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out) as finished:
+        with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out,
+                                                  phases) as finished:
             for result in finished:
                 name = _cell_of(result).name
                 if "failed" in result:

@@ -52,7 +52,15 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     aif.unlink()
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
-    assert "1 cell to run, 19 already done" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "1 cell to run, 19 already done" in printed
+    cell = "active-inference-1ep-seed0: "  # each phase, timed and named by its cell
+    phases = [line.split(cell, 1)[1] for line in printed.splitlines()
+              if cell in line and not line.startswith("done")]
+    assert phases[:2] == ["recording 1 episode of the switching policy",
+                          f"training the model for {training['steps']} steps"]
+    assert phases[2].startswith("trained in ") and phases[3].startswith("evaluating 2 episodes (K=")
+    assert phases[4].startswith("evaluated 1 of 2 episodes, success ")
     after = json.loads(aif.read_text())
     assert {k: v for k, v in after.items() if k != "wall_seconds"} == \
         {k: v for k, v in before.items() if k != "wall_seconds"}
@@ -215,6 +223,22 @@ def test_budgets_select_the_cells_that_run(tmp_path, capsys):
         "dqn-state-2ep-seed0.json", "dqn-state-2ep-seed2.json"]
 
 
+def test_pool_workers_print_each_cells_phases_unless_quiet(tmp_path, capfd):
+    argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--workers", "2"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    printed = capfd.readouterr().out  # the workers write to the inherited stdout
+    for seed in (0, 1):
+        cell = f"dqn-state-1ep-seed{seed}: "
+        lines = [line.split(cell, 1)[1] for line in printed.splitlines() if cell in line]
+        assert lines[0] == "training MlpPolicy DQN for 1 episode"
+        assert lines[1].startswith("trained ") and lines[1].endswith("evaluating 2 episodes")
+        assert lines[2].startswith("evaluated 1 of 2 episodes, success ")
+    assert main([*argv, "--quiet", "--out", str(tmp_path / "b")]) == 0
+    printed = capfd.readouterr().out
+    assert "training MlpPolicy" not in printed and "done dqn-state-1ep-seed1" in printed
+
+
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
                                                                                monkeypatch):
     pytest.importorskip("ray")
@@ -273,10 +297,10 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
 
     run_dqn = experiment.run_dqn
 
-    def broken_for_seed_0(cell, protocol):
+    def broken_for_seed_0(cell, protocol, say=None):
         if cell.seed == 0:
             raise RuntimeError("replay buffer exploded")
-        return run_dqn(cell, protocol)
+        return run_dqn(cell, protocol, say)
 
     monkeypatch.setattr(experiment, "run_dqn", broken_for_seed_0)
     out = tmp_path / "se"
@@ -333,7 +357,7 @@ def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
     script = """
 import os, pathlib, sys, time
 from testbed import experiment
-def slow_cell(cell, protocol, work, reused=None):
+def slow_cell(cell, protocol, work, reused=None, say=None):
     (work / "data").write_bytes(b"x" * 1000)
     os.write(1, f"{os.getpid()} {work}\\n".encode())  # one write: the workers share the pipe
     time.sleep(120)
