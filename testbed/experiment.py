@@ -580,7 +580,8 @@ def _results(todo: list[Cell], protocol: Protocol, workers: int, ray_address: st
         jobs = [(c, protocol, kept_source_model(out, c, protocol), phases) for c in todo]
         with contextlib.closing(ray_jobs.as_completed(
                 ray_address, _worker_cell_job, jobs,
-                on_error=lambda job, error: _failed(job[0], repr(error)))) as results:
+                on_error=lambda job, error: _failed(job[0], repr(error)),
+                worker_output=phases)) as results:
             yield results
     elif workers > 1:
         with _pool_results(todo, protocol, workers, out, phases) as results:

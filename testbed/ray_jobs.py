@@ -21,11 +21,13 @@ class RayUnavailable(RuntimeError):
 
 
 def as_completed(address: str, function: Callable, jobs: Iterable[tuple],
-                 on_error: Callable[[tuple, Exception], Any] | None = None) -> Iterator:
+                 on_error: Callable[[tuple, Exception], Any] | None = None,
+                 worker_output: bool = False) -> Iterator:
     """Run ``function(*job)`` for every job as a one-CPU Ray task; yield each result as it
     returns. A task that fails (an exception, its worker killed) raises here, or yields
     ``on_error(job, error)`` so the other tasks go on. A Ray instance started here is shut
-    down when the generator ends or is closed."""
+    down when the generator ends or is closed; ``worker_output``: it forwards what the
+    workers print to this process's output (Ray's ``log_to_driver``)."""
     try:
         import ray
     except ImportError as error:
@@ -34,7 +36,7 @@ def as_completed(address: str, function: Callable, jobs: Iterable[tuple],
     if started_here:
         env_vars = {k: os.environ[k] for k in FORWARDED_ENV if k in os.environ}
         ray.init(address=None if address == "local" else address, include_dashboard=False,
-                 log_to_driver=False, runtime_env={"env_vars": env_vars})
+                 log_to_driver=worker_output, runtime_env={"env_vars": env_vars})
     try:
         remote = ray.remote(num_cpus=1)(function)
         pending = {remote.remote(*job): job for job in jobs}
