@@ -143,11 +143,15 @@ def _make_env(cell: Cell, protocol: Protocol):
     return env
 
 
+def _silent(line: str) -> None:
+    """A phase report that goes nowhere (cells run without ``phases``)."""
+
+
 EVALUATION_SEED = 1_000_000  # episode i of every evaluation resets with seed EVALUATION_SEED + i
 
 
 def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
-              say=None) -> dict:
+              say=_silent) -> dict:
     """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions.
     ``say`` (a callable, optional) hears how far it is every tenth of the episodes."""
     successes, returns, steps = [], [], []
@@ -167,7 +171,7 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
         successes.append(bool(info.get("success", terminated)))
         returns.append(total)
         steps.append(count)
-        if say and (index + 1) % every == 0 and index + 1 < episodes:
+        if (index + 1) % every == 0 and index + 1 < episodes:
             say(_evaluation_progress(index + 1, episodes, np.mean(successes),
                                      time.perf_counter() - started))
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
@@ -181,7 +185,7 @@ def _evaluation_progress(done: int, episodes: int, success: float, seconds: floa
 
 
 def _episodes(count: int) -> str:
-    return f"{count} episode{'' if count == 1 else 's'}"
+    return _counted(count, "episode")
 
 
 def _duration(seconds: float) -> str:
@@ -206,7 +210,7 @@ class _EpsilonOverEpisodes:
         return Callback()
 
 
-def run_dqn(cell: Cell, protocol: Protocol, say=None) -> dict:
+def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
     import torch
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
@@ -225,7 +229,6 @@ def run_dqn(cell: Cell, protocol: Protocol, say=None) -> dict:
     # SB3's default logger makes an empty SB3-<time> folder in the temp dir per learn() call
     model.set_logger(Logger(folder=None, output_formats=[]))
     limit = env.spec.max_episode_steps or 1000
-    say = say or (lambda line: None)
     say(f"training {policy} DQN for {_episodes(cell.budget)}")
     started = time.perf_counter()
     model.learn(total_timesteps=cell.budget * limit + 1, callback=CallbackList(callbacks))
@@ -238,7 +241,7 @@ def run_dqn(cell: Cell, protocol: Protocol, say=None) -> dict:
 
 
 def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
-                         reused: dict | None = None, say=None) -> dict:
+                         reused: dict | None = None, say=_silent) -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
     build the preference from a demonstration, act. ``reused``, the kept model of the cell
     ``arm.model_of`` names (file name -> base64), replaces the recording and training."""
@@ -253,7 +256,6 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     env = _make_env(cell, protocol)
     arm = protocol.active_inference[cell.agent]
     folder = work / "model"
-    say = say or (lambda line: None)
     if reused:
         source = Cell(cell.task, arm.model_of, cell.budget, cell.seed).name
         say(f"planning with the model {source} kept")
@@ -419,7 +421,7 @@ def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
     evaluation's progress, timed and named by the cell (a log of hour-long cells shows
     where each one is, from a pool or Ray worker as well)."""
     started, made_by = time.perf_counter(), provenance()  # the code as it was at the start
-    say = functools.partial(_print_phase, cell) if phases else None
+    say = functools.partial(_print_phase, cell) if phases else _silent
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:
             with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
@@ -677,7 +679,11 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
 
 def cells(count: int) -> str:
     """``1 cell``, ``2 cells``."""
-    return f"{count} cell{'' if count == 1 else 's'}"
+    return _counted(count, "cell")
+
+
+def _counted(count: int, noun: str) -> str:
+    return f"{count} {noun}{'' if count == 1 else 's'}"
 
 
 def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> str:

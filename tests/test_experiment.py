@@ -297,7 +297,7 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
 
     run_dqn = experiment.run_dqn
 
-    def broken_for_seed_0(cell, protocol, say=None):
+    def broken_for_seed_0(cell, protocol, say=experiment._silent):
         if cell.seed == 0:
             raise RuntimeError("replay buffer exploded")
         return run_dqn(cell, protocol, say)
