@@ -21,9 +21,10 @@
           conaffinity="0"/>
     <geom name="ground" type="box" size="6 3 0.05" pos="0 0 -0.15" material="lawn" contype="0"
           conaffinity="0"/>
-    <!-- Collision only (group 3 is not drawn); the task adds a visual mesh of the same profile. -->
+    <!-- Collision only (group 3 is not drawn); the task adds a visual mesh of the same profile.
+         Contact bit 2 is the road: only the car's wheels carry it (car.xml). -->
     <geom name="hill" type="hfield" hfield="hill" pos="-0.6 0 0" group="3" rgba="0.3 0.6 0.25 1"
-          friction="1.5 0.005 0.0001"/>
+          friction="1.5 0.005 0.0001" contype="2" conaffinity="2"/>
     <!-- A buffer stop at the left end, its face square to the road (the task places it):
          the car hits it head-on and stops, as Gymnasium's car does at x = -1.2, instead of
          being launched up a vertical wall. Frictionless, inelastic (damping ratio 2). -->

@@ -124,6 +124,42 @@ def test_crashing_into_the_wall_at_full_start_speed_keeps_the_state_inside_its_s
                 break
 
 
+def _collides(model, first: int, second: int) -> bool:
+    """MuJoCo's contact filter for two geoms of different bodies."""
+    return bool(model.geom_contype[first] & model.geom_conaffinity[second]
+                or model.geom_contype[second] & model.geom_conaffinity[first])
+
+
+def test_the_chassis_meets_the_buffer_stop_but_leaves_the_road_to_the_wheels_exactly():
+    """Leaving the chassis out of the road's contacts saves a quarter of each physics step;
+    giving them back must not change an episode that pumps, jumps the crest or hits the stop."""
+    lean = gym.make("testbed/MountainCarRandomVelocity-v1", obs_mode="state")
+    full = gym.make("testbed/MountainCarRandomVelocity-v1", obs_mode="state")
+    model = full.unwrapped.physics.model
+    geom = full.unwrapped.physics.id
+    chassis, hill, wall = geom("geom", "car/chassis"), geom("geom", "hill"), geom("geom", "left_wall")
+    assert not _collides(model, chassis, hill) and _collides(model, chassis, wall)
+    for wheel in full.unwrapped.physics.wheel_geoms:
+        assert _collides(model, wheel, hill) and _collides(model, wheel, wall)
+    model.geom_contype[chassis] = model.geom_conaffinity[chassis] = 3
+    assert _collides(model, chassis, hill)
+    airborne = 0
+    for seed in range(12):
+        for env in (lean, full):
+            env.reset(seed=seed)
+        for step in range(200):
+            action = tasks.expert_action(lean) if seed % 3 else (0 if seed % 2 else step // 40 % 2)
+            outcomes = [env.step(action)[2:4] for env in (lean, full)]
+            lean_state, full_state = (env.unwrapped.physics.data for env in (lean, full))
+            assert np.array_equal(lean_state.qpos, full_state.qpos), (seed, step)
+            assert np.array_equal(lean_state.qvel, full_state.qvel), (seed, step)
+            airborne += lean.unwrapped.physics.wheels_on_hill() == 0
+            if any(outcomes[0]):
+                assert outcomes[0] == outcomes[1]
+                break
+    assert airborne > 0  # the episodes include jumps, where a chassis could land first
+
+
 def test_noisy_position_has_the_configured_noise():
     env = gym.make("testbed/MountainCar-v1", position_noise=0.05)
     observation, info = env.reset(seed=0, options={"position": VALLEY_POSITION})
