@@ -387,7 +387,6 @@ def provenance() -> dict:
     """What produced a cell: package versions, the source commit (when run from a git
     checkout, and whether it had uncommitted changes) and the machine."""
     import platform
-    import subprocess
 
     import mujoco
     import torch
@@ -401,6 +400,15 @@ def provenance() -> dict:
         import stable_baselines3
 
         versions["stable_baselines3"] = stable_baselines3.__version__
+    return {**versions, **_checkout_state(),
+            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
+
+
+def _checkout_state() -> dict:
+    """The source checkout's HEAD and whether its code has uncommitted changes (both None for
+    an installed package)."""
+    import subprocess
+
     source = pathlib.Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"],
@@ -409,9 +417,20 @@ def provenance() -> dict:
             ["git", "-C", str(source), "status", "--porcelain", "--untracked-files=no", "--",
              *SOURCE_FOLDERS], capture_output=True, text=True, check=True).stdout.strip())
     except (OSError, subprocess.CalledProcessError):
-        commit, dirty = None, None  # an installed package, not a checkout
-    return {**versions, "commit": commit, "uncommitted_changes": dirty,
-            "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
+        commit, dirty = None, None
+    return {"commit": commit, "uncommitted_changes": dirty}
+
+
+def cell_provenance() -> dict:
+    """:func:`provenance`, the code this process imported, and where the checkout stands now
+    if it has moved on since: a cell reads its scenes (MJCF) from disk when it starts, and a
+    long experiment's workers outlive commits."""
+    made_by = provenance()
+    now = _checkout_state()
+    if now["commit"] != made_by["commit"] or now["uncommitted_changes"] != made_by[
+            "uncommitted_changes"]:
+        return {**made_by, "checkout_at_cell_start": now}
+    return made_by
 
 
 def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
@@ -420,7 +439,7 @@ def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
     (the cell's fields, its scores, its wall time). ``phases``: print each phase and the
     evaluation's progress, timed and named by the cell (a log of hour-long cells shows
     where each one is, from a pool or Ray worker as well)."""
-    started, made_by = time.perf_counter(), provenance()  # the code as it was at the start
+    started, made_by = time.perf_counter(), cell_provenance()
     say = functools.partial(_print_phase, cell) if phases else _silent
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:

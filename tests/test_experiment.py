@@ -342,6 +342,24 @@ def test_a_cell_records_what_produced_it():
         assert isinstance(provenance["uncommitted_changes"], bool)
 
 
+def test_a_cell_says_where_the_checkout_stood_when_it_moved_on_after_the_code_was_imported(
+        monkeypatch):
+    from testbed import experiment
+
+    states = iter([{"commit": "a" * 40, "uncommitted_changes": False}] * 2
+                  + [{"commit": "b" * 40, "uncommitted_changes": True}])
+    monkeypatch.setattr(experiment, "_checkout_state", lambda: next(states))
+    experiment.provenance.cache_clear()
+    try:
+        assert "checkout_at_cell_start" not in experiment.cell_provenance()
+        moved_on = experiment.cell_provenance()
+    finally:
+        experiment.provenance.cache_clear()
+    assert moved_on["commit"] == "a" * 40 and moved_on["uncommitted_changes"] is False
+    assert moved_on["checkout_at_cell_start"] == {"commit": "b" * 40,
+                                                  "uncommitted_changes": True}
+
+
 @pytest.mark.parametrize("workers, whom", [(1, "driver"), (2, "driver"), (2, "group")])
 def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
         tmp_path, workers, whom):

@@ -137,7 +137,7 @@ def test_the_chassis_meets_the_buffer_stop_but_leaves_the_road_to_the_wheels_exa
     full = gym.make("testbed/MountainCarRandomVelocity-v1", obs_mode="state")
     model = full.unwrapped.physics.model
     geom = full.unwrapped.physics.id
-    chassis, hill, wall = geom("geom", "car/chassis"), geom("geom", "hill"), geom("geom", "left_wall")
+    chassis, hill, wall = (geom("geom", name) for name in ("car/chassis", "hill", "left_wall"))
     assert not _collides(model, chassis, hill) and _collides(model, chassis, wall)
     for wheel in full.unwrapped.physics.wheel_geoms:
         assert _collides(model, wheel, hill) and _collides(model, wheel, wall)
