@@ -427,8 +427,7 @@ def cell_provenance() -> dict:
     long experiment's workers outlive commits."""
     made_by = provenance()
     now = _checkout_state()
-    if now["commit"] != made_by["commit"] or now["uncommitted_changes"] != made_by[
-            "uncommitted_changes"]:
+    if any(made_by[key] != value for key, value in now.items()):
         return {**made_by, "checkout_at_cell_start": now}
     return made_by
 
