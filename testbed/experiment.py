@@ -210,6 +210,48 @@ class _EpsilonOverEpisodes:
         return Callback()
 
 
+class _TrainingEpisodes:
+    """Counts DQN's training episodes: every tenth of the budget it tells ``say`` how far
+    training is, and it keeps that tenth's success rate and mean length as the curve a cell
+    stores (exploring episodes, so below what the greedy evaluation scores)."""
+
+    def __new__(cls, budget: int, say):
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        every = max(1, budget // 10)
+
+        class Callback(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.curve, self.successes, self.lengths = [], [], []
+                self.started = time.perf_counter()
+
+            def _on_step(self) -> bool:
+                for done, info in zip(self.locals["dones"], self.locals["infos"], strict=True):
+                    if done:
+                        self._episode_ended(info)
+                return True
+
+            def _episode_ended(self, info: dict) -> None:
+                truncated = info.get("TimeLimit.truncated", False)
+                self.successes.append(bool(info.get("success", not truncated)))
+                self.lengths.append(int(info["episode"]["l"]))  # SB3's Monitor wraps the env
+                episodes = len(self.curve) * every + len(self.successes)
+                if len(self.successes) < every and episodes < budget:
+                    return
+                success, length = float(np.mean(self.successes)), float(np.mean(self.lengths))
+                self.curve.append([episodes, int(self.num_timesteps), round(success, 4),
+                                   round(length, 1)])
+                self.successes, self.lengths = [], []
+                if episodes < budget:
+                    seconds = time.perf_counter() - self.started
+                    left = seconds * (budget - episodes) / episodes
+                    say(f"trained {episodes} of {budget} episodes ({self.num_timesteps} steps), "
+                        f"success {success:.2f} and {length:.0f} steps an episode over the last "
+                        f"{_episodes(every)}, about {_duration(left)} left")
+
+        return Callback()
+
+
 def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
     import torch
     from stable_baselines3 import DQN
@@ -219,7 +261,8 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
     torch.set_num_threads(1)
     env = _make_env(cell, protocol)
     settings = dict(protocol.dqn)
-    callbacks = [StopTrainingOnMaxEpisodes(max_episodes=cell.budget, verbose=0)]
+    episodes = _TrainingEpisodes(cell.budget, say)
+    callbacks = [StopTrainingOnMaxEpisodes(max_episodes=cell.budget, verbose=0), episodes]
     if cell.agent == "dqn-cnn":
         callbacks.append(_EpsilonOverEpisodes(cell.budget))
         policy = "CnnPolicy"
@@ -237,6 +280,9 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
     result = _evaluate(env, lambda o: int(model.predict(o, deterministic=True)[0]),
                        protocol.evaluation_episodes, say=say)
     result["train_steps"] = int(model.num_timesteps)
+    result["training"] = {"curve": episodes.curve, "curve_columns": [
+        "episodes", "steps", "success since the last point",
+        "mean episode steps since the last point"]}
     return result
 
 

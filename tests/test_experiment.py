@@ -29,6 +29,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     assert (out / "figure.png").stat().st_size > 1000
     dqn = json.loads((out / "cells" / "dqn-state-2ep-seed1.json").read_text())
     assert dqn["train_steps"] >= 2 and 0 <= dqn["success_rate"] <= 1
+    assert [point[:2] for point in dqn["training"]["curve"]][-1] == [2, dqn["train_steps"]]
     aif = out / "cells" / "active-inference-1ep-seed0.json"
     before = json.loads(aif.read_text())
     training = before["training"]  # read from the cell's own training log
@@ -156,6 +157,21 @@ def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypat
     result = run_dqn(Cell("mountain-car", "dqn-state", 1, 0), PROTOCOLS[("mountain-car", "smoke")])
     assert 0 <= result["success_rate"] <= 1
     assert not list(tmp_path.glob("SB3-*"))
+
+
+def test_dqn_training_reports_each_tenth_of_its_episodes_and_keeps_them_as_a_curve():
+    from testbed.experiment import PROTOCOLS, Cell, run_dqn
+
+    heard = []
+    result = run_dqn(Cell("mountain-car", "dqn-state", 20, 0), PROTOCOLS[("mountain-car", "smoke")],
+                     say=heard.append)
+    curve = result["training"]["curve"]
+    assert [point[0] for point in curve] == list(range(2, 21, 2))
+    assert curve[-1][1] == result["train_steps"]
+    assert all(0 <= success <= 1 and 0 < length <= 60 for _, _, success, length in curve)
+    progress = [line for line in heard if line.startswith("trained ") and " of 20 " in line]
+    assert len(progress) == 9 and progress[0].startswith(
+        f"trained 2 of 20 episodes ({curve[0][1]} steps), success ")
 
 
 def test_the_plus_arm_trains_with_its_departures_and_plans_in_the_whitened_latent(monkeypatch,
