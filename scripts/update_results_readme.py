@@ -2,7 +2,8 @@
 
 Run after `testbed experiment sample-efficiency ... --report` has rebuilt `results.md` and
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
-`<!-- sample-efficiency summary -->` markers in README.md, and both "N of 200" cell counts.
+`<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
+counts (M and K from the paper protocol, ten seeds).
 The prose around them (what each new cell showed) is still written by hand.
 """
 
@@ -17,6 +18,10 @@ from testbed.experiment import PROTOCOLS
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
 PROTOCOL = PROTOCOLS[("mountain-car", "paper")]
+SEEDS = 10
+GRID_CELLS = len(PROTOCOL.agents) * len(PROTOCOL.budgets) * SEEDS
+ARMS = ["no", "one", "two", "three", "four", "five", "six", "seven", "eight", "nine", "ten"][
+    len(PROTOCOL.agents)] + " arms"
 MARKER_START = "<!-- sample-efficiency summary -->"
 MARKER_END = "<!-- /sample-efficiency summary -->"
 
@@ -65,14 +70,17 @@ def main() -> None:
     if not table.search(text):
         sys.exit(f"{results_readme}: no table starting with '| agent | budget' to replace")
     text = table.sub(lambda _: cell_table(), text, count=1)
-    text = re.sub(r"\d+ of 200 cells", f"{cells} of 200 cells", text)
+    text = re.sub(r"\d+ of \d+ cells \(\w+ arms\)", f"{cells} of {GRID_CELLS} cells ({ARMS})",
+                  text)
     results_readme.write_text(text)
 
     readme = ROOT / "README.md"
     text = replace_between(readme.read_text(), MARKER_START, MARKER_END, summary_table(), readme)
-    text = re.sub(r"\d+ of 200 mountain-car cells", f"{cells} of 200 mountain-car cells", text)
+    text = re.sub(r"\d+ of \d+ mountain-car cells\s+\(\w+ arms\)",
+                  f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS})", text)
     readme.write_text(text)
-    print(f"{cells} of 200 mountain-car cells; README.md and results/README.md updated")
+    print(f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS}); README.md and "
+          "results/README.md updated")
 
 
 if __name__ == "__main__":

@@ -49,9 +49,13 @@ class ActiveInferenceArm:
     absorbing: int = 0  # TrainConfig.absorbing: steps a terminated episode is held at its end
     overshooting: int = 0  # TrainConfig.overshooting: open-loop horizon of the extra term
     risk_metric: str = "latent"  # or "whitened" over the cell's own training data
-    #: an arm that plans differently with another arm's model: trained the same way, or that
-    #: arm's kept model (same budget and seed) when the experiment folder has it
+    #: an arm that plans differently with another arm's model: trained the same way, or the
+    #: model (same budget and seed) that arm, or another planning with its models, kept
     model_of: str | None = None
+    #: horizons to choose K among, per model, on ``selection_episodes`` starts apart from the
+    #: evaluation's (most successes, then fewest steps, then the shorter); empty: the planner's
+    horizons: tuple[int, ...] = ()
+    selection_episodes: int = 8
 
 
 @dataclasses.dataclass(frozen=True)
@@ -78,21 +82,25 @@ MOUNTAIN_CAR_PLANNER = {"horizon": 30, "depth": 3, "samples": 100, "rho": 0.1}
 PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon": 15, "depth": 6},
                               absorbing=50, overshooting=30, risk_metric="whitened")
 #: the mountain car's active-inference arms: the paper's; the absorbing goal, observation
-#: overshooting and a whitened risk on a finer tree, which leave the valley from rest; and the
+#: overshooting and a whitened risk on a finer tree, which leave the valley from rest; the
 #: same models planning 120 steps ahead instead of 90, which rescued three failing seeds of six
-#: on four starts (README, "Why seeds fail")
+#: on four starts (README, "Why seeds fail"); and the same models choosing between the two
+#: horizons on their own starts, apart from the evaluation's
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
     "active-inference-plus": PLUS_ARM,
     "active-inference-plus-long": dataclasses.replace(
         PLUS_ARM, planner={**PLUS_ARM.planner, "horizon": 20}, model_of="active-inference-plus"),
+    "active-inference-plus-select": dataclasses.replace(
+        PLUS_ARM, horizons=(15, 20), model_of="active-inference-plus"),
 }
 MOUNTAIN_CAR_SMOKE_ARMS = {
     name: dataclasses.replace(arm, train_preset="debug", train_steps=None,
                               planner={"horizon": 4 if arm.model_of else 3, "depth": 2,
                                        "samples": 8, "rho": 0.1},
                               absorbing=min(arm.absorbing, 5),
-                              overshooting=min(arm.overshooting, 3))
+                              overshooting=min(arm.overshooting, 3),
+                              horizons=(3, 4) if arm.horizons else (), selection_episodes=1)
     for name, arm in MOUNTAIN_CAR_ARMS.items()}
 RACING_ARMS = {"active-inference": ActiveInferenceArm(
     "cpu", 3000, {"horizon": 10, "depth": 2, "samples": 2, "rho": 1e-4})}
@@ -148,6 +156,7 @@ def _silent(line: str) -> None:
 
 
 EVALUATION_SEED = 1_000_000  # episode i of every evaluation resets with seed EVALUATION_SEED + i
+SELECTION_SEED = 2_000_000  # and episode i of choosing a horizon with SELECTION_SEED + i
 
 
 def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
@@ -289,8 +298,8 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
 def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
                          reused: dict | None = None, say=_silent) -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
-    build the preference from a demonstration, act. ``reused``, the kept model of the cell
-    ``arm.model_of`` names (file name -> base64), replaces the recording and training."""
+    build the preference from a demonstration, act. ``reused``, a kept model of the arm
+    ``arm.model_of`` names (:func:`kept_source_model`), replaces the recording and training."""
     import torch
 
     import tasks
@@ -303,9 +312,8 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     arm = protocol.active_inference[cell.agent]
     folder = work / "model"
     if reused:
-        source = Cell(cell.task, arm.model_of, cell.budget, cell.seed).name
-        say(f"planning with the model {source} kept")
-        _unpack_model(reused, folder)
+        say(f"planning with the model {reused['cell']} kept")
+        _unpack_model(reused["files"], folder)
     else:
         _train_cell_model(cell, protocol, work, folder, say)
     model = trainer.load_model(folder, env.observation_space, env.action_space)
@@ -316,24 +324,47 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     else:
         preference, metric = _build_preference(cell, arm, model, observations, actions,
                                                work / "data", folder / PREFERENCE)
-    agent = agents.ActiveInferenceAgent(model, preference, env.action_space,
-                                        PlannerConfig(**arm.planner), seed=cell.seed, metric=metric)
+    def planning_with(horizon: int):  # a fresh agent: its draws do not depend on what ran before
+        return agents.ActiveInferenceAgent(
+            model, preference, env.action_space,
+            PlannerConfig(**{**arm.planner, "horizon": horizon}), seed=cell.seed, metric=metric)
+
+    selection = _choose_horizon(env, planning_with, arm, say) if arm.horizons else None
+    horizon = selection["horizon"] if selection else arm.planner["horizon"]
+    agent = planning_with(horizon)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    say(f"evaluating {protocol.evaluation_episodes} episodes (K={arm.planner['horizon']}, "
+    say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
         f"D={arm.planner['depth']}, N={arm.planner['samples']})")
     result = {**_evaluate(env, agent.act, protocol.evaluation_episodes, say=say),
               "training": training_summary(folder / trainer.METRICS),
-              "imagined_demonstration": demonstration}
+              "imagined_demonstration": demonstration,
+              **({"horizon_selection": selection} if selection else {})}
     if reused:  # the model is kept once, by its own cell
-        return {**result, "model_from": Cell(cell.task, arm.model_of, cell.budget,
-                                             cell.seed).name}
+        return {**result, "model_from": reused["cell"]}
     kept = {name: base64.b64encode((folder / name).read_bytes()).decode()
             for name in KEPT_MODEL_FILES}
     return {**result, "model_files": kept}
 
 
+def _choose_horizon(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> dict:
+    """Each of ``arm.horizons`` acting on ``arm.selection_episodes`` starts of their own
+    (seeds from SELECTION_SEED, apart from the evaluation's); the chosen horizon has the most
+    successes, then the fewest steps, then the shortest tree. Returns the scores and choice."""
+    say(f"choosing K among {', '.join(map(str, arm.horizons))} on "
+        f"{_episodes(arm.selection_episodes)} apart from the evaluation's")
+    scores = {horizon: _evaluate(env, planning_with(horizon).act, arm.selection_episodes,
+                                 base_seed=SELECTION_SEED) for horizon in arm.horizons}
+    chosen = min(arm.horizons, key=lambda horizon: (-scores[horizon]["success_rate"],
+                                                    scores[horizon]["mean_steps"], horizon))
+    say("; ".join(f"K={horizon}: success {score['success_rate']:.2f} in "
+                  f"{score['mean_steps']:.0f} steps" for horizon, score in scores.items())
+        + f"; planning with K={chosen}")
+    return {"horizon": chosen, "episodes": arm.selection_episodes, "seed": SELECTION_SEED,
+            "scores": {str(horizon): score for horizon, score in scores.items()}}
+
+
 def _unpack_model(files: dict, folder: pathlib.Path) -> None:
-    """Write a kept model (file name -> base64, as :func:`kept_source_model` gives it)."""
+    """Write a kept model's files (name -> base64, as :func:`kept_source_model` gives them)."""
     folder.mkdir()
     for name, data in files.items():
         (folder / name).write_bytes(base64.b64decode(data))
@@ -513,29 +544,40 @@ def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
 
 
 def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib.Path | None:
-    """The kept model folder of the cell whose model ``cell``'s arm plans with (``model_of``,
-    same budget and seed), or None: no such arm, or not kept yet."""
+    """The kept model folder, same budget and seed, of the arm ``cell``'s arm plans with
+    (``model_of``) or else of another arm planning with that arm's models (one that trained
+    its own because none was kept then), or None: no such arm, or none kept yet."""
     arm = protocol.active_inference.get(cell.agent)
     if arm is None or arm.model_of is None:
         return None
-    folder = _model_folder(out, Cell(cell.task, arm.model_of, cell.budget, cell.seed))
-    return folder if all((folder / name).is_file() for name in KEPT_MODEL_FILES) else None
+    siblings = [name for name, other in protocol.active_inference.items()
+                if other.model_of == arm.model_of and name != cell.agent]
+    for source in (arm.model_of, *siblings):
+        folder = _model_folder(out, Cell(cell.task, source, cell.budget, cell.seed))
+        if all((folder / name).is_file() for name in KEPT_MODEL_FILES):
+            return folder
+    return None
 
 
 def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
-    """:func:`_source_folder`'s files (name -> base64), which travel to any worker."""
+    """:func:`_source_folder`'s cell (``cell``) and files (``files``, name -> base64), which
+    travel to any worker."""
     folder = _source_folder(out, cell, protocol)
     if folder is None:
         return None
-    return {name: base64.b64encode((folder / name).read_bytes()).decode()
-            for name in KEPT_MODEL_FILES}
+    return {"cell": folder.name, "files": {
+        name: base64.b64encode((folder / name).read_bytes()).decode()
+        for name in KEPT_MODEL_FILES}}
 
 
-def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path) -> str:
+def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
+                   horizon: int | None = None) -> str:
     """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
-    did: its planner, preference and episode seeds (the planner's own draws differ). What it
-    writes goes to ``runs/replay/<cell>``, not beside the kept model."""
-    planner = protocol.active_inference[cell.agent].planner
+    did: its planner (with ``horizon``, the one the cell chose, if it chose), preference and
+    episode seeds (the planner's own draws differ). What it writes goes to
+    ``runs/replay/<cell>``, not beside the kept model."""
+    planner = {**protocol.active_inference[cell.agent].planner,
+               **({"horizon": horizon} if horizon else {})}
     flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
     tree = " ".join(f"--{flag} {planner[field]}" for flag, field in flags.items())
     limit = f" --max-steps {protocol.max_steps}" if protocol.max_steps else ""
@@ -552,11 +594,12 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     cell = _cell_of(result)
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
+    chosen = result.get("horizon_selection", {}).get("horizon")
     if "model_from" in result:  # another cell's kept model, planning this cell's way
         folder = out / "models" / result["model_from"]
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
-            result["replay"] = replay_command(cell, protocol, folder)
+            result["replay"] = replay_command(cell, protocol, folder, chosen)
     elif kept:
         folder = _model_folder(out, cell)
         folder.mkdir(parents=True, exist_ok=True)
@@ -564,7 +607,7 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
             atomic.write_bytes(folder / name, base64.b64decode(data))
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
-            result["replay"] = replay_command(cell, protocol, folder)
+            result["replay"] = replay_command(cell, protocol, folder, chosen)
     atomic.write_text(path, json.dumps(result, indent=1))
     (out / "failures" / f"{path.stem}.txt").unlink(missing_ok=True)  # an earlier try's
     fault_point("experiment-cell")

@@ -21,7 +21,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     assert main(argv) == 0
     cells = sorted((out / "cells").glob("*.json"))
     agents = ("active-inference", "active-inference-plus", "active-inference-plus-long",
-              "dqn-state", "dqn-stack4")
+              "active-inference-plus-select", "dqn-state", "dqn-stack4")
     assert len(cells) == len(agents) * 2 * 2  # agents x budgets x seeds
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert {(r["agent"], r["budget"]) for r in rows} == {(a, b) for a in agents for b in ("1", "2")}
@@ -54,7 +54,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "1 cell to run, 19 already done" in printed
+    assert "1 cell to run, 23 already done" in printed
     cell = "active-inference-1ep-seed0: "  # each phase, timed and named by its cell
     phases = [line.split(cell, 1)[1] for line in printed.splitlines()
               if cell in line and not line.startswith("done")]
@@ -67,7 +67,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
         {k: v for k, v in before.items() if k != "wall_seconds"}
 
 
-def test_an_arm_that_plans_with_another_arms_kept_model_does_not_train_again(
+def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         tmp_path, capsys, monkeypatch):
     import shutil
 
@@ -96,6 +96,32 @@ def test_an_arm_that_plans_with_another_arms_kept_model_does_not_train_again(
     assert replay[replay.index("--out") + 1] == "runs/replay/active-inference-plus-long-1ep-seed1"
     own = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed0.json").read_text())
     assert "model_from" not in own and (out / own["model"] / "checkpoint.pt").is_file()
+
+    # the select arm finds seed 1's model with the plus arm and seed 0's with the long arm
+    capsys.readouterr()
+    assert main([*base, "--agents", "active-inference-plus-select"]) == 0
+    printed = capsys.readouterr().out
+    assert len(trained) == 1
+    cell = "active-inference-plus-select-1ep-seed1: "
+    said = [line.split(cell, 1)[1] for line in printed.splitlines() if cell in line]
+    assert said[:2] == ["planning with the model active-inference-plus-1ep-seed1 kept",
+                        "choosing K among 3, 4 on 1 episode apart from the evaluation's"]
+    for seed, source in ((1, "active-inference-plus"), (0, "active-inference-plus-long")):
+        chose = json.loads(
+            (out / "cells" / f"active-inference-plus-select-1ep-seed{seed}.json").read_text())
+        assert chose["model_from"] == f"{source}-1ep-seed{seed}"
+        selection = chose["horizon_selection"]
+        assert selection["seed"] == 2_000_000 and sorted(selection["scores"]) == ["3", "4"]
+        best = min((-score["success_rate"], score["mean_steps"], int(horizon))
+                   for horizon, score in selection["scores"].items())
+        assert selection["horizon"] == best[2]
+        replay = shlex.split(chose["replay"])
+        assert replay[replay.index("--K") + 1] == str(selection["horizon"])
+        if seed == 1:  # the same model and the same K evaluate as the arm with that K did
+            same = {3: source, 4: "active-inference-plus-long"}[selection["horizon"]]
+            fixed = json.loads((out / "cells" / f"{same}-1ep-seed1.json").read_text())
+            assert {k: chose[k] for k in ("success_rate", "mean_return", "mean_steps")} == \
+                {k: fixed[k] for k in ("success_rate", "mean_return", "mean_steps")}
 
 
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
@@ -295,7 +321,7 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert main([*base, "--seeds", "3", "--report"]) == 0
     printed = capsys.readouterr().out
     row = f"| dqn-state | 2 | 0 | {cell['success_rate']:.2f} | {cell['success_rate']:.3f} |"
-    assert row in printed and "1 of 30 cells (5 arms x 2 budgets x 3 seeds)" in printed
+    assert row in printed and "1 of 36 cells (6 arms x 2 budgets x 3 seeds)" in printed
     assert row in (out / "results.md").read_text()  # rebuilt, and no cell was run
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
     reader_gone = subprocess.Popen(  # as ``testbed ... --report | head -0``
