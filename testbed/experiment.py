@@ -528,7 +528,10 @@ def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
 
 
 def _print_phase(cell: Cell, text: str) -> None:
-    print(f"{time.strftime('%H:%M:%S')} {cell.name}: {text}", flush=True)
+    """One whole line in one write: workers share the stdout, and ``print`` writes the line
+    and its newline apart, so another worker's line could land between them."""
+    sys.stdout.write(f"{time.strftime('%H:%M:%S')} {cell.name}: {text}\n")
+    sys.stdout.flush()
 
 
 def _cell_path(out: pathlib.Path, cell: Cell) -> pathlib.Path:
