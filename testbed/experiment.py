@@ -341,9 +341,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
               **({"horizon_selection": selection} if selection else {})}
     if reused:  # the model is kept once, by its own cell
         return {**result, "model_from": reused["cell"]}
-    kept = {name: base64.b64encode((folder / name).read_bytes()).decode()
-            for name in KEPT_MODEL_FILES}
-    return {**result, "model_files": kept}
+    return {**result, "model_files": _pack_model(folder)}
 
 
 def _choose_horizon(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> dict:
@@ -361,6 +359,12 @@ def _choose_horizon(env, planning_with, arm: ActiveInferenceArm, say=_silent) ->
         + f"; planning with K={chosen}")
     return {"horizon": chosen, "episodes": arm.selection_episodes, "seed": SELECTION_SEED,
             "scores": {str(horizon): score for horizon, score in scores.items()}}
+
+
+def _pack_model(folder: pathlib.Path) -> dict:
+    """A model folder's kept files as name -> base64, a form that travels to any worker."""
+    return {name: base64.b64encode((folder / name).read_bytes()).decode()
+            for name in KEPT_MODEL_FILES}
 
 
 def _unpack_model(files: dict, folder: pathlib.Path) -> None:
@@ -568,9 +572,7 @@ def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict
     folder = _source_folder(out, cell, protocol)
     if folder is None:
         return None
-    return {"cell": folder.name, "files": {
-        name: base64.b64encode((folder / name).read_bytes()).decode()
-        for name in KEPT_MODEL_FILES}}
+    return {"cell": folder.name, "files": _pack_model(folder)}
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
@@ -598,16 +600,15 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
     chosen = result.get("horizon_selection", {}).get("horizon")
+    folder = None
     if "model_from" in result:  # another cell's kept model, planning this cell's way
         folder = out / "models" / result["model_from"]
-        result["model"] = str(folder.relative_to(out))
-        if protocol is not None:
-            result["replay"] = replay_command(cell, protocol, folder, chosen)
     elif kept:
         folder = _model_folder(out, cell)
         folder.mkdir(parents=True, exist_ok=True)
         for name, data in kept.items():
             atomic.write_bytes(folder / name, base64.b64decode(data))
+    if folder is not None:
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
             result["replay"] = replay_command(cell, protocol, folder, chosen)
