@@ -301,3 +301,35 @@ def test_explain_averages_the_observation_spread_over_every_leaf_policys_whole_p
     assert abs(variance - float(per_step.mean())) < 0.002  # 0.075, not the 0.08 of all branches
     expected_entropy = float((0.5 * torch.log(2 * math.pi * math.e * per_step)).mean())
     assert abs(entropy - expected_entropy) < 0.01
+
+
+@pytest.mark.parametrize("fused", [True, False])
+def test_a_seeded_planner_imagines_the_same_whatever_else_draws_from_torch(fused):
+    """Its transition and observation noise come from its generator, not torch's global
+    one, so a cell's evaluation does not depend on what ran before it in the process."""
+    import gymnasium as gym
+    import numpy as np
+
+    from training.model import ModelConfig, StateSpaceModel
+
+    torch.manual_seed(0)
+    model = StateSpaceModel(gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+                            gym.spaces.Discrete(3), ModelConfig()).eval()
+    if not fused:  # model.transition step by step
+        model.sample_rollout = None
+    config = PlannerConfig(horizon=3, depth=2, samples=50, rho=0.5)
+    belief = torch.randn(50, model.state_dim)
+
+    def plan_after(global_draws: int) -> torch.Tensor:
+        planner = Planner(model, discrete_policies(3), Gaussian(torch.zeros(model.state_dim),
+                                                                torch.ones(model.state_dim)),
+                          config, generator=torch.Generator().manual_seed(7))
+        torch.randn(global_draws)
+        return planner.plan(belief).G
+
+    first, second = plan_after(1), plan_after(1000)
+    assert torch.equal(first, second)
+    other = Planner(model, discrete_policies(3), Gaussian(torch.zeros(model.state_dim),
+                                                          torch.ones(model.state_dim)),
+                    config, generator=torch.Generator().manual_seed(8)).plan(belief).G
+    assert not torch.equal(first, other)  # the noise is drawn, not absent
