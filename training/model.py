@@ -71,8 +71,11 @@ class Gaussian:
     mean: torch.Tensor
     std: torch.Tensor
 
-    def sample(self) -> torch.Tensor:
-        return self.mean + self.std * torch.randn_like(self.std)
+    def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
+        """One reparameterised draw, from ``generator`` if given (else torch's global one)."""
+        noise = torch.randn(self.std.shape, generator=generator, dtype=self.std.dtype,
+                            device=self.std.device)
+        return self.mean + self.std * noise
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """Summed over all but the batch dimension."""

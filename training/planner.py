@@ -125,21 +125,13 @@ def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
     return Gaussian(mean, variance.sqrt())
 
 
-def _draw(shape, generator: torch.Generator | None) -> torch.Tensor:
-    """Standard-normal noise from ``generator`` (the planner's own), so that what a plan
-    imagines does not depend on what else in the process drew from torch's global one."""
-    return torch.randn(shape, generator=generator)
-
-
-def _sample(gaussian, generator: torch.Generator | None) -> torch.Tensor:
-    return gaussian.mean + gaussian.std * _draw(gaussian.std.shape, generator)
-
-
 def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
              generator: torch.Generator | None = None) -> torch.Tensor:
     """(steps, B, S) transition samples, each action held: only this part is sequential.
-    Uses the model's fused ``sample_rollout`` when it has one."""
-    noise = _draw((steps, *states.shape), generator)
+    Uses the model's fused ``sample_rollout`` when it has one. The noise comes from
+    ``generator`` (the planner's own), so that what a plan imagines does not depend on what
+    else in the process drew from torch's global generator."""
+    noise = torch.randn((steps, *states.shape), generator=generator)
     fused = getattr(model, "sample_rollout", None)
     if fused is not None:
         return fused(states, actions, steps, noise)
@@ -295,7 +287,7 @@ class Planner:
         if getattr(model, "is_image", False):
             spread = _sample_statistics(means, config.pixel_variance_floor)
         else:
-            observed = _sample(likelihood, self.generator).reshape(shape)
+            observed = likelihood.sample(self.generator).reshape(shape)
             spread = _sample_statistics(observed, 1e-12)
         variance = (spread.std**2).flatten(1).mean(1)
         return _gaussian_entropy(spread.std), means.mean(1), variance
@@ -313,7 +305,7 @@ def loop_root_G(planner: Planner, belief: torch.Tensor) -> torch.Tensor:
             flat, local = states, torch.zeros(())
             actions = policy.expand(len(states), -1)
             for _ in range(config.horizon):
-                flat = _sample(model.transition(flat, actions), planner.generator)
+                flat = model.transition(flat, actions).sample(planner.generator)
                 stats = _sample_statistics(planner.risk_states(flat)[None],
                                            config.state_variance_floor)
                 local = local + kl_divergence(stats, Gaussian(preference.mean[None],
