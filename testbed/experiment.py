@@ -15,6 +15,7 @@ import contextlib
 import csv
 import dataclasses
 import functools
+import hashlib
 import io
 import json
 import os
@@ -162,8 +163,10 @@ SELECTION_SEED = 2_000_000  # and episode i of choosing a horizon with SELECTION
 def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
               say=_silent) -> dict:
     """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions.
-    ``say`` (a callable, optional) hears how far it is every tenth of the episodes."""
+    ``say`` (a callable, optional) hears how far it is every tenth of the episodes.
+    ``actions_sha256`` fingerprints every action taken: a rerun acted the same if it matches."""
     successes, returns, steps = [], [], []
+    taken = hashlib.sha256()
     started, every = time.perf_counter(), max(1, episodes // 10)
     for index in range(episodes):
         observation, _ = env.reset(seed=base_seed + index)
@@ -172,7 +175,9 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
             reset()
         total, count = 0.0, 0
         while True:
-            observation, reward, terminated, truncated, info = env.step(act(observation))
+            action = act(observation)
+            taken.update(np.asarray(action).tobytes())
+            observation, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             count += 1
             if terminated or truncated:
@@ -184,7 +189,7 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
             say(_evaluation_progress(index + 1, episodes, np.mean(successes),
                                      time.perf_counter() - started))
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "mean_steps": float(np.mean(steps))}
+            "mean_steps": float(np.mean(steps)), "actions_sha256": taken.hexdigest()}
 
 
 def _evaluation_progress(done: int, episodes: int, success: float, seconds: float) -> str:

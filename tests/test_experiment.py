@@ -120,8 +120,25 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         if seed == 1:  # the same model and the same K evaluate as the arm with that K did
             same = {3: source, 4: "active-inference-plus-long"}[selection["horizon"]]
             fixed = json.loads((out / "cells" / f"{same}-1ep-seed1.json").read_text())
-            assert {k: chose[k] for k in ("success_rate", "mean_return", "mean_steps")} == \
-                {k: fixed[k] for k in ("success_rate", "mean_return", "mean_steps")}
+            compared = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
+            assert {k: chose[k] for k in compared} == {k: fixed[k] for k in compared}
+
+
+def test_an_evaluation_fingerprints_every_action_it_took():
+    import gymnasium as gym
+
+    from testbed.experiment import _evaluate
+
+    def evaluated(act):
+        with contextlib.closing(gym.make("MountainCar-v0", max_episode_steps=30)) as env:
+            return _evaluate(env, act, episodes=2)
+
+    steps = iter(range(10**6))
+    push_right, again = evaluated(lambda _: 2), evaluated(lambda _: 2)
+    once_left = evaluated(lambda _: 0 if next(steps) == 45 else 2)  # episode 2, step 16
+    assert push_right == again and push_right["mean_steps"] == once_left["mean_steps"] == 30
+    assert push_right["mean_return"] == once_left["mean_return"]
+    assert push_right["actions_sha256"] != once_left["actions_sha256"]
 
 
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
