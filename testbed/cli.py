@@ -375,6 +375,7 @@ def cmd_run(args) -> None:
     import torch
 
     import tasks
+    from testbed.rollouts import ActionFingerprint
     from training import agent as agents
     from training import planner as planning
     from training.trainer import CheckpointError, load_model
@@ -457,8 +458,9 @@ def cmd_run(args) -> None:
             raise CommandError(str(error)) from error
         print(f"first belief: Bayes' rule on o_0 over the {len(initial_states)} initial states "
               f"of {first_belief_data}")
+    agent_seed = args.seed if args.agent_seed is None else args.agent_seed
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
-                                        seed=args.seed, metric=metric,
+                                        seed=agent_seed, metric=metric,
                                         initial_states=initial_states)
     labels = getattr(env.unwrapped, "action_labels", None)
     if labels is None or len(labels) != len(agent.env_actions):
@@ -472,7 +474,7 @@ def cmd_run(args) -> None:
         recorder.log_preference(preference)
     explain_steps = set(args.explain_at or ((0,) if args.explain else ()))
     bar = _progress_bar(args.episodes, "episodes")
-    results = []
+    results, taken = [], ActionFingerprint()
     for episode in range(args.episodes):
         observation, _ = env.reset(seed=args.seed + episode, options=reset_options)
         agent.reset()
@@ -482,6 +484,7 @@ def cmd_run(args) -> None:
         frames = [env.render()] if args.video and episode == 0 else None
         while True:
             action = agent.act(observation)
+            taken.add(action)
             if recorder is not None:
                 recorder.log_step(observation, agent)
                 physics = env.unwrapped.physics
@@ -539,7 +542,8 @@ def cmd_run(args) -> None:
                "mean_steps": float(np.mean([r["steps"] for r in results])),
                "planner": dataclasses_asdict(config),
                "risk_metric": "latent" if metric is None else "whitened",
-               "first_belief": args.first_belief, "seed": args.seed, "results": results}
+               "first_belief": args.first_belief, "seed": args.seed, "agent_seed": agent_seed,
+               "actions_sha256": taken.hexdigest(), "results": results}
     out = pathlib.Path(args.summary or out_dir / f"run-summary{suffix}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out, json.dumps(summary, indent=1))
@@ -873,7 +877,11 @@ def build_parser() -> argparse.ArgumentParser:
                      help="the belief after o_0: the filter's q(s_0 | o_0) (the paper's) or "
                           "Bayes' rule on o_0 with the training episodes' initial states as "
                           "the prior (it keeps what o_0 leaves open, e.g. the start velocity)")
-    sub.add_argument("--seed", type=int, default=0)
+    sub.add_argument("--seed", type=int, default=0,
+                     help="episode i resets with SEED + i, the demonstration with SEED + 10000")
+    sub.add_argument("--agent-seed", type=int, metavar="SEED",
+                     help="seeds the agent's own draws (default: --seed); a sample-efficiency "
+                          "cell's replay passes the cell's seed, and so acts as the cell did")
     sub.add_argument("--explain", action="store_true",
                      help="print every policy's risk, ambiguity and G at the first decision")
     sub.add_argument("--explain-at", type=_step_list, metavar="STEPS",

@@ -15,7 +15,6 @@ import contextlib
 import csv
 import dataclasses
 import functools
-import hashlib
 import io
 import json
 import os
@@ -35,6 +34,7 @@ import numpy as np
 
 from testbed import atomic, ray_jobs
 from testbed.faults import fault_point
+from testbed.rollouts import ActionFingerprint
 
 TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
 
@@ -166,7 +166,7 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
     ``say`` (a callable, optional) hears how far it is every tenth of the episodes.
     ``actions_sha256`` fingerprints every action taken: a rerun acted the same if it matches."""
     successes, returns, steps = [], [], []
-    taken = hashlib.sha256()
+    taken = ActionFingerprint()
     started, every = time.perf_counter(), max(1, episodes // 10)
     for index in range(episodes):
         observation, _ = env.reset(seed=base_seed + index)
@@ -176,7 +176,7 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
         total, count = 0.0, 0
         while True:
             action = act(observation)
-            taken.update(np.asarray(action).tobytes())
+            taken.add(action)
             observation, reward, terminated, truncated, info = env.step(action)
             total += float(reward)
             count += 1
@@ -583,9 +583,9 @@ def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
                    horizon: int | None = None) -> str:
     """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
-    did: its planner (with ``horizon``, the one the cell chose, if it chose), preference and
-    episode seeds (the planner's own draws differ). What it writes goes to
-    ``runs/replay/<cell>``, not beside the kept model."""
+    did: its planner (with ``horizon``, the one the cell chose, if it chose), preference,
+    episode seeds and agent seed, so it takes the same actions (``actions_sha256``). What it
+    writes goes to ``runs/replay/<cell>``, not beside the kept model."""
     planner = {**protocol.active_inference[cell.agent].planner,
                **({"horizon": horizon} if horizon else {})}
     flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
@@ -594,7 +594,8 @@ def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
     with contextlib.suppress(ValueError):  # a folder under the working one reads shorter
         model = model.relative_to(pathlib.Path.cwd())
     return (f"testbed run {TASKS[cell.task]} --model {model} --preference {model / PREFERENCE} "
-            f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED}{limit} "
+            f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED} "
+            f"--agent-seed {cell.seed}{limit} "
             f"--out runs/replay/{cell.name}")
 
 

@@ -1,13 +1,29 @@
-"""Run one policy in one environment and keep the frames a person would watch."""
+"""Run one policy in one environment and keep the frames a person would watch, or a
+fingerprint of every action it took."""
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 
 import gymnasium as gym
 import numpy as np
 
 from testbed.policies import make_policy
+
+
+class ActionFingerprint:
+    """SHA-256 over every action taken, in order, as float64: two runs that match acted the
+    same (an evaluation's ``actions_sha256``; a replay checks itself against it)."""
+
+    def __init__(self):
+        self._sha256 = hashlib.sha256()
+
+    def add(self, action) -> None:
+        self._sha256.update(np.asarray(action, dtype=np.float64).tobytes())
+
+    def hexdigest(self) -> str:
+        return self._sha256.hexdigest()
 
 
 @dataclasses.dataclass

@@ -47,7 +47,8 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
         assert main(replay[1:]) == 0
     replayed = json.loads(
         (tmp_path / "runs/replay/active-inference-1ep-seed0/run-summary.json").read_text())
-    assert replayed["episodes"] == 2
+    assert replayed["episodes"] == 2 and replayed["agent_seed"] == 0
+    assert replayed["actions_sha256"] == before["actions_sha256"]  # it acted as the cell did
     assert sorted(p.name for p in kept.iterdir()) == sorted(
         ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
     aif.unlink()
