@@ -3,7 +3,8 @@
 Run after `testbed experiment sample-efficiency ... --report` has rebuilt `results.md` and
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
 `<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
-counts (M and K from the paper protocol, ten seeds).
+counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
+to be evaluated again) count neither as cells nor in the hours.
 The prose around them (what each new cell showed) is still written by hand.
 """
 
@@ -31,13 +32,17 @@ def cell_table() -> str:
     return (GRID / "results.md").read_text().strip()
 
 
+def current_cells() -> list[dict]:
+    """The cells the tables hold, as `--report` wrote them to results.json."""
+    return json.loads((GRID / "results.json").read_text())["cells"]
+
+
 def summary_table() -> str:
     """Mean success +- std over seeds, one row per arm, one column per budget, with wall hours."""
     rows = json.loads((GRID / "results.json").read_text())["summary"]
     summary = {(row["agent"], row["budget"]): row for row in rows}
     hours = defaultdict(float)
-    for path in (GRID / "cells").glob("*.json"):
-        cell = json.loads(path.read_text())
+    for cell in current_cells():
         hours[cell["agent"]] += cell["wall_seconds"] / 3600
     header = "| agent | " + " | ".join(f"{b:,} ep" for b in PROTOCOL.budgets) + " | cell hours |"
     lines = [header, "| --- |" + " ---: |" * (len(PROTOCOL.budgets) + 1)]
@@ -63,7 +68,7 @@ def replace_between(text: str, start: str, end: str, body: str, where: Path) -> 
 
 
 def main() -> None:
-    cells = len(list((GRID / "cells").glob("*.json")))
+    cells = len(current_cells())
     results_readme = ROOT / "results" / "README.md"
     text = results_readme.read_text()
     table = re.compile(r"^\| agent \| budget.*?(?=\n\n)", re.S | re.M)

@@ -615,6 +615,11 @@ def cmd_experiment(args) -> None:
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
         print(experiment.grid_progress(args.task, args.preset, args.seeds, results))
+        again = experiment.awaiting_evaluation(out)
+        if again:
+            print(f"{experiment.cells(len(again))} left out: evaluated before the agent was "
+                  "reset between episodes (its belief carried over); rerun the experiment's "
+                  "command to evaluate them again, with their kept models where kept")
         failed = experiment.unretried_failures(out)
         if failed:
             print(f"{experiment.cells(len(failed))} failed and not retried yet "

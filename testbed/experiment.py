@@ -158,11 +158,16 @@ def _silent(line: str) -> None:
 
 EVALUATION_SEED = 1_000_000  # episode i of every evaluation resets with seed EVALUATION_SEED + i
 SELECTION_SEED = 2_000_000  # and episode i of choosing a horizon with SELECTION_SEED + i
+#: stored in every cell. 2: the agent is reset before every episode. 1 (cells without the
+#: field, before 2026-12-18): an active-inference agent carried its belief and last action
+#: from the end of one episode into the start of the next (DQN cells were unaffected)
+EVALUATION_PROTOCOL = 2
 
 
 def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
-              say=_silent) -> dict:
-    """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions.
+              say=_silent, reset=None) -> dict:
+    """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions;
+    ``reset`` (an agent's, if it keeps a belief) runs before each episode's first action.
     ``say`` (a callable, optional) hears how far it is every tenth of the episodes.
     ``actions_sha256`` fingerprints every action taken: a rerun acted the same if it matches."""
     successes, returns, steps = [], [], []
@@ -170,8 +175,7 @@ def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
     started, every = time.perf_counter(), max(1, episodes // 10)
     for index in range(episodes):
         observation, _ = env.reset(seed=base_seed + index)
-        reset = getattr(act, "reset", None)
-        if reset:
+        if reset is not None:
             reset()
         total, count = 0.0, 0
         while True:
@@ -340,12 +344,14 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
     say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
         f"D={arm.planner['depth']}, N={arm.planner['samples']})")
-    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes, say=say),
+    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes, say=say,
+                          reset=agent.reset),
               "training": training_summary(folder / trainer.METRICS),
               "imagined_demonstration": demonstration,
               **({"horizon_selection": selection} if selection else {})}
-    if reused:  # the model is kept once, by its own cell
-        return {**result, "model_from": reused["cell"]}
+    if reused:  # the model is kept once, by its own cell (this one, re-evaluated)
+        return {**result, **({"model_from": reused["cell"]} if reused["cell"] != cell.name
+                             else {})}
     return {**result, "model_files": _pack_model(folder)}
 
 
@@ -355,8 +361,11 @@ def _choose_horizon(env, planning_with, arm: ActiveInferenceArm, say=_silent) ->
     successes, then the fewest steps, then the shortest tree. Returns the scores and choice."""
     say(f"choosing K among {', '.join(map(str, arm.horizons))} on "
         f"{_episodes(arm.selection_episodes)} apart from the evaluation's")
-    scores = {horizon: _evaluate(env, planning_with(horizon).act, arm.selection_episodes,
-                                 base_seed=SELECTION_SEED) for horizon in arm.horizons}
+    scores = {}
+    for horizon in arm.horizons:
+        agent = planning_with(horizon)
+        scores[horizon] = _evaluate(env, agent.act, arm.selection_episodes,
+                                    base_seed=SELECTION_SEED, reset=agent.reset)
     chosen = min(arm.horizons, key=lambda horizon: (-scores[horizon]["success_rate"],
                                                     scores[horizon]["mean_steps"], horizon))
     say("; ".join(f"K={horizon}: success {score['success_rate']:.2f} in "
@@ -532,7 +541,7 @@ def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
                 result = run_active_inference(cell, protocol, pathlib.Path(work), reused, say)
         else:
             result = run_dqn(cell, protocol, say)
-    return {**dataclasses.asdict(cell), **result,
+    return {**dataclasses.asdict(cell), **result, "evaluation_protocol": EVALUATION_PROTOCOL,
             "wall_seconds": round(time.perf_counter() - started, 1), "provenance": made_by}
 
 
@@ -555,10 +564,37 @@ def _model_folder(out: pathlib.Path, cell: Cell) -> pathlib.Path:
     return out / "models" / cell.name
 
 
+def evaluated_before_resets(result: dict) -> bool:
+    """An active-inference cell of evaluation protocol 1, whose agent carried its belief
+    from one episode into the next: the tables leave it out and a run evaluates it again."""
+    return (result["agent"].startswith("active-inference")
+            and result.get("evaluation_protocol", 1) < EVALUATION_PROTOCOL)
+
+
+def _stored(out: pathlib.Path, cell: Cell) -> dict | None:
+    path = _cell_path(out, cell)
+    return json.loads(path.read_text()) if path.is_file() else None
+
+
+def _is_done(out: pathlib.Path, cell: Cell) -> bool:
+    stored = _stored(out, cell)
+    return stored is not None and not evaluated_before_resets(stored)
+
+
+def _is_kept(folder: pathlib.Path) -> bool:
+    return all((folder / name).is_file() for name in KEPT_MODEL_FILES)
+
+
 def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib.Path | None:
-    """The kept model folder, same budget and seed, of the arm ``cell``'s arm plans with
-    (``model_of``) or else of another arm planning with that arm's models (one that trained
-    its own because none was kept then), or None: no such arm, or none kept yet."""
+    """The kept model folder that ``cell`` plans with instead of training: the one it planned
+    with before, if it is to be evaluated again (:func:`evaluated_before_resets`); else, same
+    budget and seed, that of the arm ``cell``'s arm plans with (``model_of``) or of another
+    arm planning with that arm's models (one that trained its own because none was kept
+    then); or None: no such arm, or none kept yet."""
+    stored = _stored(out, cell)
+    if stored and evaluated_before_resets(stored) and "model" in stored \
+            and _is_kept(out / stored["model"]):
+        return out / stored["model"]
     arm = protocol.active_inference.get(cell.agent)
     if arm is None or arm.model_of is None:
         return None
@@ -566,7 +602,7 @@ def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib
                 if other.model_of == arm.model_of and name != cell.agent]
     for source in (arm.model_of, *siblings):
         folder = _model_folder(out, Cell(cell.task, source, cell.budget, cell.seed))
-        if all((folder / name).is_file() for name in KEPT_MODEL_FILES):
+        if _is_kept(folder):
             return folder
     return None
 
@@ -601,7 +637,8 @@ def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
 
 def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None) -> dict:
     """Write a cell's result atomically under ``out/cells`` (an active-inference cell's model
-    first, under ``out/models``, so that a stored cell always has it); returns it."""
+    first, under ``out/models``, so that a stored cell always has it); returns it. A cell
+    evaluated again keeps the scores it replaces (``evaluated_before_resets``)."""
     cell = _cell_of(result)
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
@@ -614,6 +651,14 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
         folder.mkdir(parents=True, exist_ok=True)
         for name, data in kept.items():
             atomic.write_bytes(folder / name, base64.b64decode(data))
+    elif _is_kept(_model_folder(out, cell)):  # its own kept model, evaluated again
+        folder = _model_folder(out, cell)
+    replaced = _stored(out, cell)
+    if replaced and evaluated_before_resets(replaced):
+        result["evaluated_before_resets"] = {
+            key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
+                                           "horizon_selection", "wall_seconds")
+            if key in replaced} | {"commit": replaced.get("provenance", {}).get("commit")}
     if folder is not None:
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
@@ -761,14 +806,17 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     manifest_path = out / "experiment.json"
     atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
-            if not _cell_path(out, c).is_file()
+            if not _is_done(out, c)
             and (not agents or c.agent in agents) and (not budgets or c.budget in budgets)
             and (not only_seeds or c.seed in only_seeds)]
     # small budgets first (a partial grid is a whole low-budget column), and in a budget the
     # cells that only evaluate a kept model
     todo.sort(key=lambda c: (c.budget, _source_folder(out, c, protocol) is None, c.seed, c.agent))
-    done = sum(_cell_path(out, c).is_file() for c in cells_for(task, protocol, seeds))
-    progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}")
+    done = sum(_is_done(out, c) for c in cells_for(task, protocol, seeds))
+    again = sum(_cell_path(out, c).is_file() for c in todo)
+    progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}"
+             + (f"; {again} of them evaluated again, their agent reset before every episode "
+                f"this time" if again else ""))
     failures = []
     try:
         with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out,
@@ -813,6 +861,12 @@ def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> st
             f"{len(protocol.budgets)} budgets x {seeds} seeds)")
 
 
+def awaiting_evaluation(out: pathlib.Path) -> list[str]:
+    """The stored cells left out of the tables until a run evaluates them again."""
+    return sorted(p.stem for p in (pathlib.Path(out) / "cells").glob("*.json")
+                  if evaluated_before_resets(json.loads(p.read_text())))
+
+
 def unretried_failures(out: pathlib.Path) -> list[str]:
     """The cells whose last try failed and that no later run has stored (their tracebacks
     are in ``out/failures``)."""
@@ -821,8 +875,10 @@ def unretried_failures(out: pathlib.Path) -> list[str]:
 
 
 def report(out: pathlib.Path, task: str) -> list[dict]:
-    """Rebuild the tables and the figure from the finished cells (after each one)."""
-    results = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+    """Rebuild the tables and the figure from the finished cells (after each one), those to
+    be evaluated again left out (:func:`evaluated_before_resets`); returns them."""
+    stored = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+    results = [result for result in stored if not evaluated_before_resets(result)]
     write_tables(results, out)
     write_figure(results, out / "figure.png", task)
     return results

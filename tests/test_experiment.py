@@ -142,6 +142,73 @@ def test_an_evaluation_fingerprints_every_action_it_took():
     assert push_right["actions_sha256"] != once_left["actions_sha256"]
 
 
+def test_an_evaluation_resets_the_agent_before_every_episode():
+    import gymnasium as gym
+
+    from testbed.experiment import _evaluate
+
+    calls = []
+    with contextlib.closing(gym.make("MountainCar-v0", max_episode_steps=5)) as env:
+        _evaluate(env, lambda _: calls.append("act") or 1, episodes=3,
+                  reset=lambda: calls.append("reset"))
+    assert calls == (["reset"] + ["act"] * 5) * 3
+
+
+def test_an_active_inference_cell_starts_every_episode_from_a_fresh_belief(monkeypatch):
+    from testbed.experiment import PROTOCOLS, Cell, compute_cell
+    from training.agent import ActiveInferenceAgent
+
+    protocol = PROTOCOLS["mountain-car", "smoke"]
+    act, fresh = ActiveInferenceAgent.act, []
+    monkeypatch.setattr(ActiveInferenceAgent, "act",
+                        lambda self, o: fresh.append(self.belief is None) or act(self, o))
+    for agent, episodes in (("active-inference", 2), ("active-inference-plus-select", 2 + 2)):
+        fresh.clear()  # the select arm also acts on one selection start for each of two K
+        result = compute_cell(Cell("mountain-car", agent, 1, 0), protocol)
+        assert result["evaluation_protocol"] == 2
+        assert sum(fresh) == episodes and len(fresh) == 60 * episodes  # 60-step episodes
+
+
+def test_cells_evaluated_before_resets_are_left_out_then_evaluated_again_with_their_models(
+        tmp_path, capsys, monkeypatch):
+    from training import trainer
+
+    out = tmp_path / "se"
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--budgets", "1", "--out", str(out)]
+    arms = ["--agents", "active-inference,active-inference-plus,active-inference-plus-select,"
+            "dqn-state"]
+    assert main([*base, *arms]) == 0
+    cells = {name: out / "cells" / f"{name}-1ep-seed0.json" for name in (
+        "active-inference", "active-inference-plus-select", "dqn-state")}
+    before = {name: json.loads(path.read_text()) for name, path in cells.items()}
+    for name, result in before.items():  # as stored before the fix: no protocol field
+        old = {k: v for k, v in result.items() if k != "evaluation_protocol"}
+        path = cells[name]
+        path.write_text(json.dumps({**old, "success_rate": 0.5, "mean_steps": 33.0}))
+    capsys.readouterr()
+    assert main([*base, "--report"]) == 0
+    printed = capsys.readouterr().out
+    assert "2 cells left out: evaluated before the agent was reset" in printed
+    table = printed.split("\n3 of ")[0]
+    assert "| active-inference | 1 |" not in table and "| dqn-state | 1 |" in table
+    trained = []
+    train = trainer.train
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: trained.append(a) or train(*a, **k))
+    assert main([*base, *arms]) == 0
+    printed = capsys.readouterr().out
+    assert "2 cells to run, 2 already done" in printed and "2 of them evaluated again" in printed
+    assert trained == []  # both plan with the models they planned with before
+    for name in ("active-inference", "active-inference-plus-select"):
+        again = json.loads(cells[name].read_text())
+        assert again["evaluation_protocol"] == 2
+        assert again["evaluated_before_resets"]["success_rate"] == 0.5
+        assert again["evaluated_before_resets"]["mean_steps"] == 33.0
+        assert again["model"] == before[name]["model"] and again["replay"] == before[name]["replay"]
+        assert again.get("model_from") == before[name].get("model_from")
+    assert json.loads(cells["dqn-state"].read_text())["success_rate"] == 0.5  # DQN: untouched
+
+
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
     from testbed.experiment import training_summary
 
