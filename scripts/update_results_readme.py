@@ -14,7 +14,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from testbed.experiment import PROTOCOLS
+from testbed.experiment import PROTOCOLS, evaluated_before_resets
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
@@ -44,17 +44,24 @@ def summary_table() -> str:
     hours = defaultdict(float)
     for cell in current_cells():
         hours[cell["agent"]] += cell["wall_seconds"] / 3600
+    waiting = defaultdict(int)  # (agent, budget) -> cells to be evaluated again
+    for path in (GRID / "cells").glob("*.json"):
+        cell = json.loads(path.read_text())
+        if evaluated_before_resets(cell):
+            waiting[cell["agent"], cell["budget"]] += 1
     header = "| agent | " + " | ".join(f"{b:,} ep" for b in PROTOCOL.budgets) + " | cell hours |"
     lines = [header, "| --- |" + " ---: |" * (len(PROTOCOL.budgets) + 1)]
     for agent in PROTOCOL.agents:
         entries = []
         for budget in PROTOCOL.budgets:
-            row = summary.get((agent, budget))
+            row, again = summary.get((agent, budget)), waiting[agent, budget]
+            later = f"{again} to evaluate again"
             if row is None:
-                entries.append("not run")
+                entries.append(later if again else "not run")
             else:
                 mean, std = row["success_mean"], row["success_std"]
-                entries.append(f"{mean:.2f} +- {std:.2f} ({row['seeds']})")
+                entries.append(f"{mean:.2f} +- {std:.2f} ({row['seeds']}"
+                               + (f"; {later})" if again else ")"))
         lines.append(f"| `{agent}` | " + " | ".join(entries) + f" | {hours[agent]:.1f} |")
     return "\n".join(lines)
 
