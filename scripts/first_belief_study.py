@@ -1,6 +1,7 @@
 """How well three first beliefs start a kept mountain-car model on the evaluation's starts.
 
 Usage: python scripts/first_belief_study.py EXPERIMENT_DIR CELL [--starts 20] [--work DIR]
+(EXPERIMENT_DIR: a mountain-car `testbed experiment sample-efficiency` folder)
 
 For each start (reset seeds 1,000,000 + i, the evaluation's) the car swings left for 30 steps
 and then pushes right until the flag (120 steps at most); the model imagines the same actions
@@ -29,27 +30,35 @@ SWING = [0] * 30 + [1] * 90  # left, then right: the way out of the valley
 SAMPLES = 100
 
 
-def main() -> None:
+def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("experiment", type=pathlib.Path)
     parser.add_argument("cell", help="e.g. active-inference-plus-long-100ep-seed1")
     parser.add_argument("--starts", type=int, default=20)
     parser.add_argument("--work", type=pathlib.Path, help="where the dataset is recorded again")
-    args = parser.parse_args()
-    stored = json.loads((args.experiment / "cells" / f"{args.cell}.json").read_text())
+    args = parser.parse_args(argv)
+    path = args.experiment / "cells" / f"{args.cell}.json"
+    if not path.is_file():
+        parser.error(f"{path} is no stored cell of a mountain-car experiment")
+    stored = json.loads(path.read_text())
     if "model" not in stored:
-        parser.error(f"{args.cell} kept no model")
+        parser.error(f"{args.cell} kept no model (only active-inference cells keep one)")
+    experiment = json.loads((args.experiment / "experiment.json").read_text())
+    env_id, max_steps = experiment["env_id"], experiment["protocol"]["max_steps"]
     work = args.work or pathlib.Path(tempfile.mkdtemp(prefix="first-belief-"))
-    data = record_dataset(stored, args.experiment / stored["model"], work)
-    for name, row in compare(args.experiment / stored["model"], data, args.starts).items():
+    model = args.experiment / stored["model"]
+    data = record_dataset(stored, env_id, max_steps, model, work)
+    for name, row in compare(model, data, env_id, max_steps, args.starts).items():
         print(f"{name:8s} rmse steps 1-30 {row[0]:.3f}  31-120 {row[1]:.3f}  "
               f"imagined swing reaches the flag {row[2]:.2f}  "
               f"median highest imagined position {row[3]:.2f}")
     if not args.work:
         shutil.rmtree(work)
+    return 0
 
 
-def record_dataset(stored: dict, model: pathlib.Path, work: pathlib.Path) -> pathlib.Path:
+def record_dataset(stored: dict, env_id: str, max_steps: int | None, model: pathlib.Path,
+                   work: pathlib.Path) -> pathlib.Path:
     """The cell's training data recorded again under ``work/data`` (same seed, same data)."""
     import tasks  # noqa: F401  (registers the ids)
     from testbed import datasets
@@ -58,7 +67,8 @@ def record_dataset(stored: dict, model: pathlib.Path, work: pathlib.Path) -> pat
     data = work / "data"
     if not data.exists():
         datasets.generate(data, datasets.GenerationRequest(
-            "testbed/MountainCar-v1", stored["budget"], "switching", stored["seed"]), workers=1)
+            env_id, stored["budget"], "switching", stored["seed"], max_steps=max_steps),
+            workers=1)
     expected = json.loads((model / "config.json").read_text())["dataset_fingerprint"]
     if dataset_fingerprint(data) != expected:
         raise SystemExit(f"{data} is not the data {model} trained on (fingerprint "
@@ -67,7 +77,10 @@ def record_dataset(stored: dict, model: pathlib.Path, work: pathlib.Path) -> pat
 
 
 @torch.no_grad()
-def compare(model_dir: pathlib.Path, data: pathlib.Path, starts: int) -> dict:
+def compare(model_dir: pathlib.Path, data: pathlib.Path, env_id: str, max_steps: int | None,
+            starts: int) -> dict:
+    """Per first belief: the two RMSEs, the share of imagined swings reaching the flag and the
+    median highest imagined position."""
     import gymnasium as gym
 
     import tasks
@@ -76,7 +89,7 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, starts: int) -> dict:
     from training.data import action_vectors
 
     torch.manual_seed(0)
-    env = gym.make("testbed/MountainCar-v1")
+    env = gym.make(env_id, **({"max_episode_steps": max_steps} if max_steps else {}))
     model = trainer.load_model(model_dir, env.observation_space, env.action_space).eval()
     initial_states = agents.initial_states_from_dataset(model, data)
 
@@ -121,4 +134,4 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, starts: int) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    raise SystemExit(main())

@@ -1,6 +1,7 @@
 """The command line: list, info, render and bench, and its errors."""
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -387,6 +388,33 @@ def test_the_ambiguity_script_compares_the_two_variants_first_decisions(tmp_path
     with pytest.raises(SystemExit):
         script["main"](["--random", str(tmp_path), "--zero", str(runs["zero"])])
     assert "is not a run folder" in capsys.readouterr().err
+
+
+def test_the_first_belief_script_compares_three_starts_of_a_kept_cell_model(tmp_path, capsys):
+    import runpy
+
+    out = tmp_path / "se"
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+                 "--seeds", "1", "--agents", "active-inference-plus,dqn-state", "--budgets", "1",
+                 "--quiet", "--out", str(out)]) == 0
+    capsys.readouterr()
+    script = runpy.run_path("scripts/first_belief_study.py")
+    cell = "active-inference-plus-1ep-seed0"
+    assert script["main"]([str(out), cell, "--starts", "2", "--work", str(tmp_path / "w")]) == 0
+    rows = {line.split()[0]: [float(number) for number in re.findall(r"-?\d+\.\d+", line)]
+            for line in capsys.readouterr().out.splitlines()}
+    assert sorted(rows) == ["bayes", "carried", "filter"]
+    for rmse_early, rmse_late, reaches, highest in rows.values():
+        assert rmse_early > 0 and rmse_late > 0 and 0 <= reaches <= 1 and highest > -1.3
+    assert rows["filter"] != rows["carried"]
+    other = tmp_path / "other"  # a dataset of another seed where the cell's should be
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "1", "--max-steps", "60",
+                 "--seed", "5", "--out", str(other / "data")]) == 0
+    with pytest.raises(SystemExit, match="is not the data"):
+        script["main"]([str(out), cell, "--work", str(other)])
+    with pytest.raises(SystemExit):
+        script["main"]([str(out), "dqn-state-1ep-seed0"])
+    assert "kept no model" in capsys.readouterr().err
 
 
 def test_run_acts_with_a_snapshot_and_names_its_files_after_it(tmp_path, capsys):
