@@ -963,6 +963,9 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
         axis.fill_between(budgets, low, high, alpha=0.2)
+        if len(budgets) == 1:  # a band needs two budgets: one budget's spread is a bar
+            axis.errorbar(budgets, mean, yerr=[mean - low, high - mean], fmt="none",
+                          ecolor=line.get_color(), capsize=4)
         for row, value in zip(mine, mean, strict=True):  # a partial grid says so
             if row["seeds"] < most_seeds:
                 point = (row["budget"], round(float(value), 2))

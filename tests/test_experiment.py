@@ -8,6 +8,7 @@ import shlex
 import subprocess
 import sys
 
+import imageio.v3 as iio
 import numpy as np
 import pytest
 
@@ -543,3 +544,16 @@ experiment.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2])
             os.killpg(process.pid, signal.SIGKILL)
     assert list(scratch.iterdir()) == []  # every work folder removed
     assert list((out / "cells").iterdir()) == []
+
+
+def test_the_figure_shows_the_seeds_spread_of_an_arm_run_at_one_budget(tmp_path):
+    from testbed.experiment import write_figure
+
+    def cells(rates):
+        return [{"agent": "active-inference-plus-long", "budget": 100, "seed": seed,
+                 "success_rate": rate, "mean_return": -100.0} for seed, rate in enumerate(rates)]
+
+    write_figure(cells([0.5, 0.5]), tmp_path / "flat.png", "mountain-car")
+    write_figure(cells([0.2, 0.8]), tmp_path / "spread.png", "mountain-car")  # same mean
+    flat, spread = (iio.imread(tmp_path / name) for name in ("flat.png", "spread.png"))
+    assert flat.shape == spread.shape and (flat != spread).any()
