@@ -116,11 +116,9 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, env_id: str, max_steps:
         first = model.prepare_observations(torch.as_tensor(observation[None])).expand(SAMPLES, -1)
         fresh = model.posterior(torch.zeros(SAMPLES, model.state_dim),
                                 torch.zeros(SAMPLES, model.action_size), first)
-        weights = torch.softmax(model.likelihood(initial_states).log_prob(
-            first[:1].expand(len(initial_states), -1)), 0)
-        drawn = initial_states[torch.multinomial(weights, SAMPLES, replacement=True)]
+        bayes, _ = agents.bayes_first_belief(model, initial_states, first[:1], fresh.std)
         beliefs = {"filter": fresh.sample(),
-                   "bayes": drawn + fresh.std * torch.randn(SAMPLES, model.state_dim),
+                   "bayes": bayes.sample(),
                    "carried": model.posterior(carried, last_action, first).sample()}
         swing = vectors(SWING[:len(positions)])[None].expand(SAMPLES, -1, -1)
         for name, belief in beliefs.items():

@@ -170,6 +170,20 @@ def load_risk_metric(path, state_size: int) -> RiskMetric | None:
         raise ValueError(f"{path} holds a bad risk metric: {error}") from error
 
 
+def bayes_first_belief(model: StateSpaceModel, initial_states: torch.Tensor,
+                       prepared: torch.Tensor, std: torch.Tensor,
+                       generator: torch.Generator | None = None) -> tuple[Gaussian, float]:
+    """Bayes' rule on o_0 (``prepared``, one prepared observation) with ``initial_states``
+    (E, S) as the prior: len(std) states drawn in proportion to the likelihood of o_0, each
+    widened by the filter's ``std`` (a kernel of the empirical prior). Also returns how many
+    initial states the belief effectively rests on, 1 / sum(w^2)."""
+    log_weights = model.likelihood(initial_states).log_prob(
+        prepared.expand(len(initial_states), *prepared.shape[1:]))
+    weights = torch.softmax(log_weights, 0)
+    index = torch.multinomial(weights, len(std), replacement=True, generator=generator)
+    return Gaussian(initial_states[index], std), float(1 / weights.square().sum())
+
+
 class ActiveInferenceAgent:
     """Keeps a belief of N samples; each step updates it with the posterior and replans."""
 
@@ -214,7 +228,8 @@ class ActiveInferenceAgent:
         posterior = self.model.posterior(self.belief, actions,
                                          prepared.expand(samples, *prepared.shape[1:]))
         if first and self.initial_states is not None:
-            posterior = self._bayes_first_belief(prepared, posterior.std)
+            posterior, self.effective_starts = bayes_first_belief(
+                self.model, self.initial_states, prepared, posterior.std, self.generator)
         self.last_posterior = posterior
         self.belief = posterior.mean + posterior.std * torch.randn(
             posterior.std.shape, generator=self.generator)
@@ -222,16 +237,3 @@ class ActiveInferenceAgent:
         choice = self.last_plan.action_index
         self.previous_action = self.policy_vectors[choice][None]
         return self.env_actions[choice]
-
-    def _bayes_first_belief(self, prepared: torch.Tensor, std: torch.Tensor) -> Gaussian:
-        """N initial states drawn in proportion to the likelihood of o_0, each widened by the
-        filter's own std (a kernel of the empirical prior)."""
-        states = self.initial_states
-        log_weights = self.model.likelihood(states).log_prob(
-            prepared.expand(len(states), *prepared.shape[1:]))
-        weights = torch.softmax(log_weights, 0)
-        #: how many initial states the first belief effectively rests on, 1 / sum(w^2)
-        self.effective_starts = float(1 / weights.square().sum())
-        index = torch.multinomial(weights, self.config.samples, replacement=True,
-                                  generator=self.generator)
-        return Gaussian(states[index], std)
