@@ -307,8 +307,8 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
 def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
                          reused: dict | None = None, say=_silent) -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
-    build the preference from a demonstration, act. ``reused``, a kept model of the arm
-    ``arm.model_of`` names (:func:`kept_source_model`), replaces the recording and training."""
+    build the preference from a demonstration, act. ``reused``, a kept model trained the same
+    way (:func:`kept_source_model`), replaces the recording and training."""
     import torch
 
     import tasks
@@ -589,18 +589,20 @@ def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib
     """The kept model folder that ``cell`` plans with instead of training: the one it planned
     with before, if it is to be evaluated again (:func:`evaluated_before_resets`); else, same
     budget and seed, that of the arm ``cell``'s arm plans with (``model_of``) or of another
-    arm planning with that arm's models (one that trained its own because none was kept
-    then); or None: no such arm, or none kept yet."""
+    arm planning with that arm's models, which trained its own because none was kept then
+    (so a source arm's cell that kept none finds the model such an arm trained the same
+    way); or None: no such arm, or none kept yet."""
     stored = _stored(out, cell)
     if stored and evaluated_before_resets(stored) and "model" in stored \
             and _is_kept(out / stored["model"]):
         return out / stored["model"]
     arm = protocol.active_inference.get(cell.agent)
-    if arm is None or arm.model_of is None:
+    if arm is None:
         return None
-    siblings = [name for name, other in protocol.active_inference.items()
-                if other.model_of == arm.model_of and name != cell.agent]
-    for source in (arm.model_of, *siblings):
+    source_arm = arm.model_of or cell.agent
+    trained_alike = [name for name, other in protocol.active_inference.items()
+                     if other.model_of == source_arm and name != cell.agent]
+    for source in ([arm.model_of] if arm.model_of else []) + trained_alike:
         folder = _model_folder(out, Cell(cell.task, source, cell.budget, cell.seed))
         if _is_kept(folder):
             return folder

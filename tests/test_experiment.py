@@ -126,6 +126,30 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             assert {k: chose[k] for k in compared} == {k: fixed[k] for k in compared}
 
 
+def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
+        tmp_path, monkeypatch):
+    from training import trainer
+
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--budgets", "1", "--agents"]
+    alone, out = tmp_path / "alone", tmp_path / "se"
+    assert main([*base, "active-inference-plus", "--out", str(alone)]) == 0  # trains its own
+    assert main([*base, "active-inference-plus-long", "--out", str(out)]) == 0  # none kept yet
+    trained = []
+    train = trainer.train
+    monkeypatch.setattr(trainer, "train", lambda *a, **k: trained.append(a) or train(*a, **k))
+    assert main([*base, "active-inference-plus", "--out", str(out)]) == 0
+    assert trained == []
+    name = "active-inference-plus-1ep-seed0.json"
+    reused = json.loads((out / "cells" / name).read_text())
+    assert reused["model_from"] == "active-inference-plus-long-1ep-seed0"
+    assert reused["model"] == "models/active-inference-plus-long-1ep-seed0"
+    assert not (out / "models" / "active-inference-plus-1ep-seed0").exists()
+    own = json.loads((alone / "cells" / name).read_text())
+    compared = ("success_rate", "mean_steps", "actions_sha256", "training")
+    assert {k: reused[k] for k in compared} == {k: own[k] for k in compared}
+
+
 def test_an_evaluation_fingerprints_every_action_it_took():
     import gymnasium as gym
 
