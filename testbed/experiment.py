@@ -162,6 +162,7 @@ SELECTION_SEED = 2_000_000  # and episode i of choosing a horizon with SELECTION
 #: field, before 2026-12-18): an active-inference agent carried its belief and last action
 #: from the end of one episode into the start of the next (DQN cells were unaffected)
 EVALUATION_PROTOCOL = 2
+EVALUATION_SCORES = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
 
 
 def _evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
@@ -342,10 +343,18 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     horizon = selection["horizon"] if selection else arm.planner["horizon"]
     agent = planning_with(horizon)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
-        f"D={arm.planner['depth']}, N={arm.planner['samples']})")
-    result = {**_evaluate(env, agent.act, protocol.evaluation_episodes, say=say,
-                          reset=agent.reset),
+    known = (reused or {}).get("evaluations", {}).get(str(horizon))
+    if known:
+        say(f"K={horizon}: {known['cell']} evaluated this model so (same preference, starts "
+            "and agent seed), so its scores are this cell's")
+        scores = {**{key: known[key] for key in EVALUATION_SCORES},
+                  "evaluation_from": known["cell"]}
+    else:
+        say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
+            f"D={arm.planner['depth']}, N={arm.planner['samples']})")
+        scores = _evaluate(env, agent.act, protocol.evaluation_episodes, say=say,
+                           reset=agent.reset)
+    result = {**scores,
               "training": training_summary(folder / trainer.METRICS),
               "imagined_demonstration": demonstration,
               **({"horizon_selection": selection} if selection else {})}
@@ -611,11 +620,35 @@ def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib
 
 def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
     """:func:`_source_folder`'s cell (``cell``) and files (``files``, name -> base64), which
-    travel to any worker."""
+    travel to any worker, with :func:`_known_evaluations` of it (``evaluations``)."""
     folder = _source_folder(out, cell, protocol)
     if folder is None:
         return None
-    return {"cell": folder.name, "files": _pack_model(folder)}
+    return {"cell": folder.name, "files": _pack_model(folder),
+            "evaluations": _known_evaluations(out, cell, protocol, folder)}
+
+
+def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
+                       folder: pathlib.Path) -> dict:
+    """Horizon (a string) -> the scores and name (``cell``) of a stored evaluation that
+    planned with the model in ``folder`` as ``cell``'s arm would at that horizon: the same
+    model and preference, tree but for K, starts and agent seed take the same actions, so
+    the cell need not act them again. Evaluations of protocol 1, or themselves copied, do
+    not count."""
+    arm = protocol.active_inference[cell.agent]
+    model = str(folder.relative_to(out))
+    known = {}
+    for name, other in sorted(protocol.active_inference.items()):
+        stored = _stored(out, Cell(cell.task, name, cell.budget, cell.seed))
+        if (name == cell.agent or stored is None or stored.get("model") != model
+                or evaluated_before_resets(stored) or "evaluation_from" in stored
+                or not all(key in stored for key in EVALUATION_SCORES)):
+            continue
+        horizon = stored.get("horizon_selection", {}).get("horizon", other.planner["horizon"])
+        if {**other.planner, "horizon": horizon} == {**arm.planner, "horizon": horizon}:
+            known.setdefault(str(horizon), {"cell": _cell_of(stored).name,
+                                            **{key: stored[key] for key in EVALUATION_SCORES}})
+    return known
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,

@@ -73,6 +73,7 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         tmp_path, capsys, monkeypatch):
     import shutil
 
+    from testbed.experiment import PROTOCOLS, Cell, compute_cell, kept_source_model
     from training import trainer
 
     out = tmp_path / "se"
@@ -124,6 +125,14 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             fixed = json.loads((out / "cells" / f"{same}-1ep-seed1.json").read_text())
             compared = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
             assert {k: chose[k] for k in compared} == {k: fixed[k] for k in compared}
+            assert chose["evaluation_from"] == f"{same}-1ep-seed1"  # so it was not acted again
+            cell = Cell("mountain-car", "active-inference-plus-select", 1, 1)
+            model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
+            assert model["evaluations"][str(selection["horizon"])]["cell"] == same + "-1ep-seed1"
+            acted = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"],
+                                 {**model, "evaluations": {}})  # acting it: the same actions
+            assert "evaluation_from" not in acted
+            assert {k: acted[k] for k in compared} == {k: fixed[k] for k in compared}
 
 
 def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
