@@ -348,7 +348,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
         say(f"K={horizon}: {known['cell']} evaluated this model so (same preference, starts "
             "and agent seed), so its scores are this cell's")
         scores = {**{key: known[key] for key in EVALUATION_SCORES},
-                  "evaluation_from": known["cell"]}
+                  "evaluation_from": {key: known[key] for key in ("cell", "commit")}}
     else:
         say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
             f"D={arm.planner['depth']}, N={arm.planner['samples']})")
@@ -611,11 +611,21 @@ def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib
     source_arm = arm.model_of or cell.agent
     trained_alike = [name for name, other in protocol.active_inference.items()
                      if other.model_of == source_arm and name != cell.agent]
+    for name in (source_arm, *trained_alike):
+        if not _trains_alike(arm, protocol.active_inference[name]):
+            raise ValueError(f"{cell.agent} and {name} share models (model_of) but train "
+                             "differently; make their training settings equal")
     for source in ([arm.model_of] if arm.model_of else []) + trained_alike:
         folder = _model_folder(out, Cell(cell.task, source, cell.budget, cell.seed))
         if _is_kept(folder):
             return folder
     return None
+
+
+def _trains_alike(arm: ActiveInferenceArm, other: ActiveInferenceArm) -> bool:
+    """Whether two arms train the same model: all but how they plan is equal."""
+    planning = {"planner": {}, "model_of": None, "horizons": (), "selection_episodes": 0}
+    return dataclasses.replace(arm, **planning) == dataclasses.replace(other, **planning)
 
 
 def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
@@ -646,8 +656,9 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
             continue
         horizon = stored.get("horizon_selection", {}).get("horizon", other.planner["horizon"])
         if {**other.planner, "horizon": horizon} == {**arm.planner, "horizon": horizon}:
-            known.setdefault(str(horizon), {"cell": _cell_of(stored).name,
-                                            **{key: stored[key] for key in EVALUATION_SCORES}})
+            known.setdefault(str(horizon), {
+                "cell": _cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
+                **{key: stored[key] for key in EVALUATION_SCORES}})
     return known
 
 

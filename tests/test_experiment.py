@@ -125,7 +125,8 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             fixed = json.loads((out / "cells" / f"{same}-1ep-seed1.json").read_text())
             compared = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
             assert {k: chose[k] for k in compared} == {k: fixed[k] for k in compared}
-            assert chose["evaluation_from"] == f"{same}-1ep-seed1"  # so it was not acted again
+            assert chose["evaluation_from"] == {  # so it was not acted again
+                "cell": f"{same}-1ep-seed1", "commit": fixed["provenance"]["commit"]}
             cell = Cell("mountain-car", "active-inference-plus-select", 1, 1)
             model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
             assert model["evaluations"][str(selection["horizon"])]["cell"] == same + "-1ep-seed1"
@@ -157,6 +158,57 @@ def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
     own = json.loads((alone / "cells" / name).read_text())
     compared = ("success_rate", "mean_steps", "actions_sha256", "training")
     assert {k: reused[k] for k in compared} == {k: own[k] for k in compared}
+
+
+def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_is_copied(
+        tmp_path):
+    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations
+
+    protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
+    (out / "cells").mkdir()
+    folder = out / "models" / "active-inference-plus-100ep-seed3"
+    scores = {"success_rate": 0.5, "mean_return": -150.0, "mean_steps": 150.0,
+              "actions_sha256": "ab"}
+
+    def store(agent, seed=3, **fields):
+        cell = {"task": "mountain-car", "agent": agent, "budget": 100, "seed": seed, **scores,
+                "evaluation_protocol": 2, "model": "models/active-inference-plus-100ep-seed3",
+                "provenance": {"commit": "c0ffee"}, **fields}
+        (out / "cells" / f"{agent}-100ep-seed{seed}.json").write_text(json.dumps(cell))
+
+    plus = Cell("mountain-car", "active-inference-plus", 100, 3)
+    store("active-inference-plus-long")
+    store("active-inference-plus-select", horizon_selection={"horizon": 15})
+    known = _known_evaluations(out, plus, protocol, folder)
+    assert {k: v["cell"] for k, v in known.items()} == {
+        "20": "active-inference-plus-long-100ep-seed3",
+        "15": "active-inference-plus-select-100ep-seed3"}
+    assert known["15"]["commit"] == "c0ffee" and known["15"]["actions_sha256"] == "ab"
+    for unusable in ({"evaluation_protocol": 1}, {"model": "models/another"},
+                     {"evaluation_from": {"cell": "x", "commit": None}}):
+        store("active-inference-plus-select", horizon_selection={"horizon": 15}, **unusable)
+        assert list(_known_evaluations(out, plus, protocol, folder)) == ["20"], unusable
+    store("active-inference-plus")  # the long cell's own stored evaluation is not another's
+    long = Cell("mountain-car", "active-inference-plus-long", 100, 3)
+    assert {k: v["cell"] for k, v in _known_evaluations(out, long, protocol, folder).items()} \
+        == {"15": "active-inference-plus-100ep-seed3"}
+    paper = Cell("mountain-car", "active-inference", 100, 3)  # K=30 D=3: another tree
+    assert _known_evaluations(out, paper, protocol, folder) == {}
+
+
+def test_arms_sharing_models_must_train_alike():
+    import dataclasses
+
+    from testbed.experiment import PROTOCOLS, Cell, _source_folder
+
+    protocol = PROTOCOLS["mountain-car", "paper"]
+    arms = dict(protocol.active_inference)
+    arms["active-inference-plus-long"] = dataclasses.replace(
+        arms["active-inference-plus-long"], train_steps=500)
+    unlike = dataclasses.replace(protocol, active_inference=arms)
+    with pytest.raises(ValueError, match="share models .* but train differently"):
+        _source_folder(pathlib.Path("/nonexistent"),
+                       Cell("mountain-car", "active-inference-plus", 100, 0), unlike)
 
 
 def test_an_evaluation_fingerprints_every_action_it_took():
