@@ -995,7 +995,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     import matplotlib.pyplot as plt
 
     key = "success" if task == "mountain-car" else "return"
-    figure, axis = plt.subplots(figsize=(6, 4), dpi=120)
+    figure, axis = plt.subplots(figsize=(7.5, 4), dpi=120)
     rows = summarise(results)
     most_seeds = max((r["seeds"] for r in rows), default=0)
     labels_at = {}  # labels already at a point: the next is stacked above them
@@ -1027,8 +1027,9 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     axis.set_ylabel("success rate" if key == "success" else "mean return")
     axis.set_title(f"sample efficiency, {task}: mean \u00b1 std over {most_seeds} seeds "
                    "unless marked", fontsize=10)
-    axis.legend()
+    # beside the axes, not over them: with six arms no corner of the plot is free of points
+    axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8, frameon=False)
     figure.tight_layout()
     with atomic.replacing(path, suffix=".png") as temporary:
-        figure.savefig(temporary)
+        figure.savefig(temporary, bbox_inches="tight")
     plt.close(figure)
