@@ -11,8 +11,9 @@ Layout of a dataset folder (it loads with ``minari.MinariDataset(DIR)``)::
 
 Episode ``i`` always runs with seeds derived from ``(seed, i)``, so the contents do not
 depend on the number of workers. Episodes are published in index order: a reader sees
-episodes ``0..n-1`` and never a half-written one. A kill leaves at most unpublished but
-complete shards (reused by ``--resume``) and staging folders (deleted by it).
+episodes ``0..n-1`` and never a half-written one (the index is rebuilt as the prefix grows by
+an eighth, see :class:`DatasetWriter`). A kill leaves at most unpublished but complete shards
+(reused by ``--resume``) and staging folders (deleted by it).
 """
 
 from __future__ import annotations
@@ -61,6 +62,7 @@ class GenerationRequest:
     jpeg: bool = False
 
     def validate(self) -> None:
+        import tasks  # noqa: F401  (registers the ids, for a caller that has not)
         from testbed.policies import POLICIES
 
         if self.env_id not in gym.registry:
@@ -221,17 +223,30 @@ def _shard_steps(shard: pathlib.Path) -> int:
 
 
 class DatasetWriter:
-    """Publishes finished shards, in index order, into the Minari index and metadata."""
+    """Publishes finished shards, in index order, into the Minari index and metadata.
+
+    Rebuilding the index costs one link per published episode, so rebuilding it after every
+    episode made a 10,000-episode recording quadratic (most of its time went to the index).
+    It is rebuilt once the prefix has grown by an eighth since the last rebuild (every
+    episode while there are few), at least every ``REFRESH_SECONDS`` so that a slow run shows
+    progress, and by :meth:`flush` at the end: linear in all. Between rebuilds a reader sees
+    an older prefix, never a half-written episode, and ``--resume`` goes by the shards."""
+
+    REFRESH_SECONDS = 30.0
+    GROWTH = 1 / 8
 
     def __init__(self, directory: pathlib.Path, request: GenerationRequest, base_metadata: dict):
         self.directory = directory
         self.request = request
         self.base_metadata = base_metadata
-        self.published = 0
+        self.published = 0  # shards finished in order: what the index holds after a flush
         self.steps = 0
+        self.indexed: int | None = None  # what the index on disk holds (None: not yet written)
+        self._indexed_at = time.monotonic()
 
     def publish_ready(self) -> int:
-        """Publish every complete shard that extends the published prefix; return the count."""
+        """Take every complete shard that extends the published prefix, rebuild the index
+        when it is due; return how many shards were taken."""
         start = self.published
         while (
             self.published < self.request.episodes
@@ -239,10 +254,25 @@ class DatasetWriter:
         ):
             self.steps += _shard_steps(_shard_dir(self.directory, self.published))
             self.published += 1
-        if self.published != start or start == 0:
-            self._write_index()
-            self._write_metadata()
+        if self._index_due():
+            self.flush()
         return self.published - start
+
+    def flush(self) -> None:
+        """Write the index and metadata for everything published, if they lag behind."""
+        if self.indexed == self.published:
+            return
+        self._write_index()
+        self._write_metadata()
+        self.indexed, self._indexed_at = self.published, time.monotonic()
+
+    def _index_due(self) -> bool:
+        if self.indexed is None or self.published == self.request.episodes:
+            return True
+        if self.published == self.indexed:
+            return False
+        grown = self.published - self.indexed >= max(1, self.GROWTH * self.indexed)
+        return grown or time.monotonic() - self._indexed_at >= self.REFRESH_SECONDS
 
     def _write_index(self) -> None:
         with atomic.replacing(self.directory / "main_data.hdf5", suffix=".hdf5") as temporary:
@@ -357,6 +387,35 @@ def _run_job(args) -> EpisodeSummary:
     return record_episode(request, index, directory)
 
 
+def _record_episodes(request: GenerationRequest, todo: list[int], directory: pathlib.Path,
+                     workers: int, ray_address: str | None,
+                     finished: Callable[[EpisodeSummary], None]) -> None:
+    """Record the episodes ``todo`` as shards under ``directory`` in this process, on a local
+    pool or on Ray, calling ``finished`` as each is written."""
+    if ray_address is not None:
+        env = _make_env(request)
+        spaces = (env.observation_space, env.action_space)
+        jobs = [(request, index) for index in todo]
+        try:
+            with contextlib.closing(
+                    ray_jobs.as_completed(ray_address, rollout_episode, jobs)) as returned:
+                for buffer, summary in returned:
+                    write_shard(directory, summary.index, buffer, spaces, request.jpeg)
+                    finished(summary)
+        except ray_jobs.RayUnavailable as error:
+            raise DatasetError(str(error)) from error
+    elif workers == 1:
+        for index in todo:
+            finished(record_episode(request, index, directory))
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
+                                                    initializer=_worker_init) as pool:
+            jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
+            for job in concurrent.futures.as_completed(jobs):
+                finished(job.result())
+
+
 def generate(
     directory,
     request: GenerationRequest,
@@ -386,28 +445,11 @@ def generate(
         if progress:
             progress(summary, writer.published)
 
-    if ray_address is not None:
-        env = _make_env(request)
-        spaces = (env.observation_space, env.action_space)
-        jobs = [(request, index) for index in todo]
-        try:
-            with contextlib.closing(
-                    ray_jobs.as_completed(ray_address, rollout_episode, jobs)) as returned:
-                for buffer, summary in returned:
-                    write_shard(directory, summary.index, buffer, spaces, request.jpeg)
-                    finished(summary)
-        except ray_jobs.RayUnavailable as error:
-            raise DatasetError(str(error)) from error
-    elif workers == 1:
-        for index in todo:
-            finished(record_episode(request, index, directory))
-    else:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
-                                                    initializer=_worker_init) as pool:
-            jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
-            for job in concurrent.futures.as_completed(jobs):
-                finished(job.result())
+    try:
+        _record_episodes(request, todo, directory, workers, ray_address, finished)
+    finally:  # an error or Ctrl-C mid-run still leaves what finished in the index
+        with contextlib.suppress(Exception):
+            writer.flush()
     if writer.published != request.episodes:
         raise DatasetError(f"only {writer.published} of {request.episodes} episodes were published")
     shutil.rmtree(directory / "staging", ignore_errors=True)

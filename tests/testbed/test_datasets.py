@@ -1,5 +1,6 @@
 """Datasets: Minari-loadable, the same whatever the worker count, and intact after kill -9."""
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -129,6 +130,59 @@ def test_kill_9_then_resume_gives_the_uninterrupted_dataset(point, reference, tm
     assert resumed.returncode == 0, resumed.stderr
     _assert_same(_contents(directory), _contents(reference))
     assert not (directory / "staging").exists()
+
+
+def _fake_shard(directory, index):
+    """A finished shard as the writer sees one: its folder and metadata."""
+    shard = directory / "episodes" / f"{index:06d}"
+    shard.mkdir(parents=True)
+    (shard / "metadata.json").write_text(json.dumps({"total_steps": 3}))
+
+
+def test_the_index_is_rebuilt_as_the_prefix_grows_not_after_every_episode(tmp_path,
+                                                                           monkeypatch):
+    # Rebuilt per episode, a 10,000-episode recording spent most of its time on the index.
+    rebuilt = []
+    monkeypatch.setattr(datasets.DatasetWriter, "_write_index",
+                        lambda writer: rebuilt.append(writer.published))
+    request = dataclasses.replace(REQUEST, episodes=2000)
+    writer = datasets.DatasetWriter(tmp_path, request, {})
+    writer.publish_ready()
+    for index in range(request.episodes):
+        _fake_shard(tmp_path, index)
+        writer.publish_ready()
+    assert rebuilt[:10] == list(range(10)) and rebuilt[-1] == 2000
+    assert len(rebuilt) < 80  # geometric growth by an eighth; 2,001 rebuilds before
+    assert json.loads((tmp_path / "metadata.json").read_text())["total_episodes"] == 2000
+    writer.flush()
+    assert len(rebuilt) == len(set(rebuilt))  # nothing rebuilt twice for the same prefix
+
+
+def test_a_slow_recording_rebuilds_the_index_at_least_every_refresh_period(tmp_path,
+                                                                          monkeypatch):
+    rebuilt = []
+    monkeypatch.setattr(datasets.DatasetWriter, "_write_index",
+                        lambda writer: rebuilt.append(writer.published))
+    monkeypatch.setattr(datasets.DatasetWriter, "REFRESH_SECONDS", 0.0)
+    writer = datasets.DatasetWriter(tmp_path, dataclasses.replace(REQUEST, episodes=50), {})
+    writer.publish_ready()
+    for index in range(50):
+        _fake_shard(tmp_path, index)
+        writer.publish_ready()
+    assert rebuilt == list(range(51))
+
+
+def test_an_error_mid_recording_leaves_every_finished_episode_in_the_index(tmp_path):
+    def stop_at_19(summary, published):
+        if published == 19:  # the index would otherwise hold 17: the next rebuild is at 20
+            raise RuntimeError("stopped by the test")
+
+    request = dataclasses.replace(REQUEST, episodes=30, max_steps=4)
+    with pytest.raises(RuntimeError, match="stopped by the test"):
+        datasets.generate(tmp_path / "data", request, progress=stop_at_19)
+    assert minari.MinariDataset(tmp_path / "data").total_episodes == 19
+    datasets.generate(tmp_path / "data", request, resume=True)
+    assert minari.MinariDataset(tmp_path / "data").total_episodes == 30
 
 
 def test_existing_folder_is_refused_without_resume_or_overwrite(reference, tmp_path, capsys):
