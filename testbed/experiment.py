@@ -993,6 +993,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    import matplotlib.ticker
 
     key = "success" if task == "mountain-car" else "return"
     figure, axis = plt.subplots(figsize=(7.5, 4), dpi=120)
@@ -1021,6 +1022,9 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
                               (row["budget"], value), textcoords="offset points",
                               xytext=(5, 4 + 10 * stacked), fontsize=8, color=line.get_color())
     axis.set_xscale("log")
+    budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0
+    axis.set_xticks(budgets_run, [f"{budget:,}" for budget in budgets_run])
+    axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     if key == "success":
         axis.set_ylim(-0.05, 1.05)
     axis.set_xlabel("training episodes")

@@ -642,3 +642,24 @@ def test_the_figure_shows_the_seeds_spread_of_an_arm_run_at_one_budget(tmp_path)
     write_figure(cells([0.2, 0.8]), tmp_path / "spread.png", "mountain-car")  # same mean
     flat, spread = (iio.imread(tmp_path / name) for name in ("flat.png", "spread.png"))
     assert flat.shape == spread.shape and (flat != spread).any()
+
+
+def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    labels = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        axis = figure.axes[0]
+        labels.append(([t.get_text() for t in axis.get_xticklabels()],
+                       len(axis.xaxis.get_minorticklocs())))
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    cells = [{"agent": "dqn-state", "budget": budget, "seed": 0, "success_rate": 0.5,
+              "mean_return": -100.0} for budget in (2, 10, 1000, 10000)]
+    write_figure(cells, tmp_path / "figure.png", "mountain-car")
+    assert labels == [(["2", "10", "1,000", "10,000"], 0)]  # not 2x10^0 and 10^3
