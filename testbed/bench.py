@@ -7,6 +7,7 @@ the same run as the reference.
 
 from __future__ import annotations
 
+import copy
 import gc
 import json
 import os
@@ -266,8 +267,42 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             racing = _decision_ms(lambda: planner.plan(belief), repeats, 2)
             rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
                              renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
+            if torch.cuda.is_available():
+                rows += _gpu_planner_rows(model, pixels, repeats, racing, cpu)
     finally:
         torch.set_num_threads(threads)
+    return rows
+
+
+def _gpu_planner_rows(model, pixels, repeats: int, racing_cpu: list[float],
+                      cpu: str) -> list[dict]:
+    """The mountain-car (K=15 D=6) and racing decisions planned on the GPU, and the racing
+    decision's CPU/GPU ratio (a plan ends by copying its levels to the CPU, so each
+    timed decision has finished on the device)."""
+    import torch
+
+    from tasks.racing import PAPER_ACTIONS
+    from training.model import Gaussian
+    from training.planner import Planner, PlannerConfig, discrete_policies
+
+    gpu = torch.cuda.get_device_name()
+    car = Planner(copy.deepcopy(model).cuda(), discrete_policies(2),
+                  Gaussian(torch.zeros(4), torch.ones(4)),
+                  PlannerConfig(horizon=15, depth=6, samples=100))
+    belief = torch.randn(100, 4)
+    rows = [_row("decision, mountain car K=15 D=6 N=100 P=2, batched, cuda", "ms",
+                 _decision_ms(lambda: car.plan(belief), repeats, 3), renderer="n/a",
+                 cpu=cpu, gpu=gpu)]
+    racing = Planner(copy.deepcopy(pixels).cuda(), torch.tensor(PAPER_ACTIONS),
+                     Gaussian(torch.zeros(16), torch.ones(16)),
+                     PlannerConfig(horizon=10, depth=2, samples=2, rho=1e-4))
+    belief = torch.randn(2, 16)
+    on_gpu = _decision_ms(lambda: racing.plan(belief), repeats, 5)
+    rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes, cuda", "ms", on_gpu,
+                     renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu, gpu=gpu))
+    rows.append(_row("decision, racing, cpu/cuda", "x",
+                     [statistics.median(racing_cpu) / statistics.median(on_gpu)],
+                     renderer="n/a", cpu=cpu, gpu=gpu))
     return rows
 
 

@@ -67,6 +67,26 @@ def _rrd_path(value: str) -> str:
     return value
 
 
+def _device_name(text: str) -> str:
+    from training.devices import check_device_name
+
+    try:
+        return check_device_name(text)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
+
+
+def _device(name: str):
+    """The torch device ``--device`` names, or a CommandError before any work if torch
+    does not see it."""
+    from training.devices import resolve_device
+
+    try:
+        return resolve_device(name)
+    except ValueError as error:
+        raise CommandError(f"--{error}") from error
+
+
 def _positive(text: str) -> int:
     try:
         value = int(text)
@@ -276,6 +296,7 @@ def cmd_train(args) -> None:
     from training import trainer
 
     env_id = _check_env_id(args.env_id)
+    device = _device(args.device)
     recorded = _dataset_env_id(args.data)
     if recorded is not None and recorded != env_id:
         raise CommandError(f"{args.data} was recorded from {recorded}, not {env_id}")
@@ -324,7 +345,8 @@ def cmd_train(args) -> None:
         recorder = TrainRecorder(args.rrd, sequences[0])
     try:
         result = trainer.train(args.data, args.out, model_config, train_config,
-                               resume=args.resume, progress=True, logger=recorder)
+                               resume=args.resume, progress=True, logger=recorder,
+                               device=device)
     except (trainer.CheckpointError, ValueError) as error:
         raise CommandError(str(error)) from error
     finally:
@@ -378,9 +400,11 @@ def cmd_run(args) -> None:
     from testbed.rollouts import ActionFingerprint
     from training import agent as agents
     from training import planner as planning
+    from training.devices import describe_device
     from training.trainer import CheckpointError, load_model
 
     env_id = _check_env_id(args.env_id)
+    device = _device(args.device)
     config = planning.PlannerConfig(horizon=args.K, depth=args.D, samples=args.N, rho=args.rho,
                                     gamma=args.gamma, ambiguity=args.ambiguity,
                                     selection=args.selection)
@@ -461,7 +485,7 @@ def cmd_run(args) -> None:
     agent_seed = args.seed if args.agent_seed is None else args.agent_seed
     agent = agents.ActiveInferenceAgent(model, preference, env.action_space, config,
                                         seed=agent_seed, metric=metric,
-                                        initial_states=initial_states)
+                                        initial_states=initial_states, device=device)
     labels = getattr(env.unwrapped, "action_labels", None)
     if labels is None or len(labels) != len(agent.env_actions):
         labels = [str(a) if np.ndim(a) == 0 else str(np.asarray(a).tolist())
@@ -543,7 +567,8 @@ def cmd_run(args) -> None:
                "planner": dataclasses_asdict(config),
                "risk_metric": "latent" if metric is None else "whitened",
                "first_belief": args.first_belief, "seed": args.seed, "agent_seed": agent_seed,
-               "actions_sha256": taken.hexdigest(), "results": results}
+               "device": describe_device(device), "actions_sha256": taken.hexdigest(),
+               "results": results}
     out = pathlib.Path(args.summary or out_dir / f"run-summary{suffix}.json")
     out.parent.mkdir(parents=True, exist_ok=True)
     atomic.write_text(out, json.dumps(summary, indent=1))
@@ -625,13 +650,15 @@ def cmd_experiment(args) -> None:
             print(f"{experiment.cells(len(failed))} failed and not retried yet "
                   f"({', '.join(failed)}); tracebacks in {out / 'failures'}")
         return
+    if args.ray is None:  # Ray's nodes may have GPUs that this machine lacks
+        _device(args.device)
     try:
         experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
                        budgets=args.budgets, only_seeds=args.only_seeds,
                        progress=lambda line: print(line, flush=True),  # a log shows each cell
-                       phases=not args.quiet)
+                       phases=not args.quiet, device=args.device)
     except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
     out = pathlib.Path(args.out)
@@ -837,6 +864,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
     sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
                      help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")
+    sub.add_argument("--device", type=_device_name, default="auto",
+                     help="auto (a GPU when torch sees one, else the CPU), cpu, cuda or cuda:N")
     sub.set_defaults(run=cmd_train)
 
     sub = commands.add_parser("evaluate-model", help="reconstruction, open-loop error, probes")
@@ -906,6 +935,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
     sub.add_argument("--plan-every", type=_positive, default=10,
                      help="log the plan panels every this many decisions")
+    sub.add_argument("--device", type=_device_name, default="auto",
+                     help="where the agent filters and plans: auto (a GPU when torch sees "
+                          "one, else the CPU), cpu, cuda or cuda:N; the same seed draws the "
+                          "same noise on either, but floating point differs, so replay a "
+                          "cell on the device it ran on")
     sub.set_defaults(run=cmd_run)
 
     sub = commands.add_parser("experiment", help="the sample-efficiency experiment (figure 8)",
@@ -933,6 +967,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--quiet", action="store_true",
                      help="print only each finished cell, not each cell's phases and its "
                           "evaluation's progress")
+    sub.add_argument("--device", type=_device_name, default="auto",
+                     help="where the cells train and plan, and racing's CNN DQN learns: auto "
+                          "(a GPU when torch sees one), cpu, cuda or cuda:N; MLP DQN stays on "
+                          "the CPU. With --ray, cuda gives each such cell one GPU of the "
+                          "cluster; under auto, Ray's cells see no GPU")
     sub.set_defaults(run=cmd_experiment)
 
     sub = commands.add_parser("viz", help="open a Rerun recording",

@@ -17,6 +17,7 @@ import dataclasses
 import functools
 import io
 import json
+import multiprocessing
 import os
 import pathlib
 import signal
@@ -35,6 +36,7 @@ import numpy as np
 from testbed import atomic, ray_jobs
 from testbed.faults import fault_point
 from testbed.rollouts import ActionFingerprint
+from training.devices import check_device_name, describe_device, resolve_device
 
 TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
 
@@ -271,7 +273,9 @@ class _TrainingEpisodes:
         return Callback()
 
 
-def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
+def run_dqn(cell: Cell, protocol: Protocol, say=_silent, device="cpu") -> dict:
+    """Train the arm's DQN for ``budget`` episodes and evaluate it; a CNN learns on
+    ``device``, an MLP on the CPU (SB3 runs small MLPs faster there than on a GPU)."""
     import torch
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import CallbackList, StopTrainingOnMaxEpisodes
@@ -286,8 +290,8 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
         callbacks.append(_EpsilonOverEpisodes(cell.budget))
         policy = "CnnPolicy"
     else:
-        policy = "MlpPolicy"
-    model = DQN(policy, env, seed=cell.seed, verbose=0, device="cpu", **settings)
+        policy, device = "MlpPolicy", "cpu"
+    model = DQN(policy, env, seed=cell.seed, verbose=0, device=device, **settings)
     # SB3's default logger makes an empty SB3-<time> folder in the temp dir per learn() call
     model.set_logger(Logger(folder=None, output_formats=[]))
     limit = env.spec.max_episode_steps or 1000
@@ -306,10 +310,11 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent) -> dict:
 
 
 def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
-                         reused: dict | None = None, say=_silent) -> dict:
+                         reused: dict | None = None, say=_silent, device="cpu") -> dict:
     """Record ``budget`` episodes (switching agent, or the demonstrator for racing), train,
     build the preference from a demonstration, act. ``reused``, a kept model trained the same
-    way (:func:`kept_source_model`), replaces the recording and training."""
+    way (:func:`kept_source_model`), replaces the recording and training. The model trains
+    and the agent plans on ``device``; the preference is built on the CPU."""
     import torch
 
     import tasks
@@ -325,7 +330,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
         say(f"planning with the model {reused['cell']} kept")
         _unpack_model(reused["files"], folder)
     else:
-        _train_cell_model(cell, protocol, work, folder, say)
+        _train_cell_model(cell, protocol, work, folder, say, device)
     model = trainer.load_model(folder, env.observation_space, env.action_space)
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     if reused:  # the preference and whitening the model's own cell built
@@ -337,13 +342,16 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     def planning_with(horizon: int):  # a fresh agent: its draws do not depend on what ran before
         return agents.ActiveInferenceAgent(
             model, preference, env.action_space,
-            PlannerConfig(**{**arm.planner, "horizon": horizon}), seed=cell.seed, metric=metric)
+            PlannerConfig(**{**arm.planner, "horizon": horizon}), seed=cell.seed, metric=metric,
+            device=device)
 
     selection = _choose_horizon(env, planning_with, arm, say) if arm.horizons else None
     horizon = selection["horizon"] if selection else arm.planner["horizon"]
     agent = planning_with(horizon)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
     known = (reused or {}).get("evaluations", {}).get(str(horizon))
+    if known and known.get("device", "cpu") != torch.device(device).type:
+        known = None  # it acted on another device type, so possibly otherwise
     if known:
         say(f"K={horizon}: {known['cell']} evaluated this model so (same preference, starts "
             "and agent seed), so its scores are this cell's")
@@ -398,7 +406,7 @@ def _unpack_model(files: dict, folder: pathlib.Path) -> None:
 
 
 def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
-                      folder: pathlib.Path, say) -> None:
+                      folder: pathlib.Path, say, device="cpu") -> None:
     """Record the cell's ``budget`` episodes under ``work/data`` and train its arm's model
     into ``folder``."""
     import minari
@@ -421,7 +429,8 @@ def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
     train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
     say(f"training the model for {train_config.steps} steps")
     started = time.perf_counter()
-    trainer.train(data, folder, model_config, train_config, cache_root=work / "cache")
+    trainer.train(data, folder, model_config, train_config, cache_root=work / "cache",
+                  device=device)
     say(f"trained in {_duration(time.perf_counter() - started)}")
 
 
@@ -537,21 +546,32 @@ def cell_provenance() -> dict:
 
 
 def compute_cell(cell: Cell, protocol: Protocol, reused: dict | None = None,
-                 phases: bool = False) -> dict:
+                 phases: bool = False, device: str = "auto") -> dict:
     """Run one cell (with ``reused``, :func:`kept_source_model`'s files); returns its result
-    (the cell's fields, its scores, its wall time). ``phases``: print each phase and the
-    evaluation's progress, timed and named by the cell (a log of hour-long cells shows
-    where each one is, from a pool or Ray worker as well)."""
+    (the cell's fields, its scores, where it ran, its wall time). ``phases``: print each
+    phase and the evaluation's progress, timed and named by the cell (a log of hour-long
+    cells shows where each one is, from a pool or Ray worker as well). ``device``, a
+    :mod:`training.devices` name, is resolved where the cell runs."""
     started, made_by = time.perf_counter(), cell_provenance()
     say = functools.partial(_print_phase, cell) if phases else _silent
+    device = resolve_device(device)
     with _sigterm_unwinds():
         if cell.agent in protocol.active_inference:
             with tempfile.TemporaryDirectory(prefix="aif-cell-") as work:
-                result = run_active_inference(cell, protocol, pathlib.Path(work), reused, say)
+                result = run_active_inference(cell, protocol, pathlib.Path(work), reused, say,
+                                              device)
         else:
-            result = run_dqn(cell, protocol, say)
+            result = run_dqn(cell, protocol, say, device)
+    ran_on = describe_device(device if _uses_device(cell, protocol) else "cpu")
     return {**dataclasses.asdict(cell), **result, "evaluation_protocol": EVALUATION_PROTOCOL,
-            "wall_seconds": round(time.perf_counter() - started, 1), "provenance": made_by}
+            "device": ran_on, "wall_seconds": round(time.perf_counter() - started, 1),
+            "provenance": made_by}
+
+
+def _uses_device(cell: Cell, protocol: Protocol) -> bool:
+    """Whether the cell computes on ``--device``: an active-inference cell or a CNN DQN (an
+    MLP DQN learns on the CPU)."""
+    return cell.agent in protocol.active_inference or cell.agent == "dqn-cnn"
 
 
 def _print_phase(cell: Cell, text: str) -> None:
@@ -643,8 +663,9 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
     """Horizon (a string) -> the scores and name (``cell``) of a stored evaluation that
     planned with the model in ``folder`` as ``cell``'s arm would at that horizon: the same
     model and preference, tree but for K, starts and agent seed take the same actions, so
-    the cell need not act them again. Evaluations of protocol 1, or themselves copied, do
-    not count."""
+    the cell need not act them again, on the same device type (``device``; another's rounding
+    can tip a close decision). Evaluations of protocol 1, or themselves copied, do not
+    count."""
     arm = protocol.active_inference[cell.agent]
     model = str(folder.relative_to(out))
     known = {}
@@ -658,16 +679,18 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
         if {**other.planner, "horizon": horizon} == {**arm.planner, "horizon": horizon}:
             known.setdefault(str(horizon), {
                 "cell": _cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
+                "device": stored.get("device", {}).get("type", "cpu"),  # before: all on the CPU
                 **{key: stored[key] for key in EVALUATION_SCORES}})
     return known
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
-                   horizon: int | None = None) -> str:
+                   horizon: int | None = None, device: str = "cpu") -> str:
     """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
     did: its planner (with ``horizon``, the one the cell chose, if it chose), preference,
-    episode seeds and agent seed, so it takes the same actions (``actions_sha256``). What it
-    writes goes to ``runs/replay/<cell>``, not beside the kept model."""
+    episode seeds, agent seed and device type (floating point differs between devices), so
+    it takes the same actions (``actions_sha256``). What it writes goes to
+    ``runs/replay/<cell>``, not beside the kept model."""
     planner = {**protocol.active_inference[cell.agent].planner,
                **({"horizon": horizon} if horizon else {})}
     flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
@@ -677,7 +700,7 @@ def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
         model = model.relative_to(pathlib.Path.cwd())
     return (f"testbed run {TASKS[cell.task]} --model {model} --preference {model / PREFERENCE} "
             f"{tree} --episodes {protocol.evaluation_episodes} --seed {EVALUATION_SEED} "
-            f"--agent-seed {cell.seed}{limit} "
+            f"--agent-seed {cell.seed}{limit} --device {device} "
             f"--out runs/replay/{cell.name}")
 
 
@@ -708,7 +731,9 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     if folder is not None:
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
-            result["replay"] = replay_command(cell, protocol, folder, chosen)
+            # cells before the device was recorded all planned on the CPU
+            device = result.get("device", {}).get("type", "cpu")
+            result["replay"] = replay_command(cell, protocol, folder, chosen, device)
     atomic.write_text(path, json.dumps(result, indent=1))
     (out / "failures" / f"{path.stem}.txt").unlink(missing_ok=True)  # an earlier try's
     fault_point("experiment-cell")
@@ -725,13 +750,13 @@ class CellsFailed(RuntimeError):
     """Some cells raised; the others were stored. Each traceback is in ``OUT/failures``."""
 
 
-def _cell_job(cell, protocol, reused=None, phases=False):  # top-level: for the pool and Ray
+def _cell_job(cell, protocol, reused=None, phases=False, device="auto"):  # for the pool and Ray
     """The cell's result, or ``{"failed": traceback}``: one failing cell must not take down
     the cells running beside it on the pool or the cluster."""
     import tasks  # noqa: F401  (registers the ids in the worker)
 
     try:
-        return compute_cell(cell, protocol, reused, phases)
+        return compute_cell(cell, protocol, reused, phases, device)
     except Exception:
         return _failed(cell, traceback.format_exc())
 
@@ -740,25 +765,28 @@ def _failed(cell: Cell, reason: str) -> dict:
     return {**dataclasses.asdict(cell), "failed": reason}
 
 
-def _worker_cell_job(cell, protocol, reused=None, phases=False):
+def _worker_cell_job(cell, protocol, reused=None, phases=False, device="auto"):
     """:func:`_cell_job` in a pool or Ray worker, which exits once SIGTERM has unwound its
     cell (a pool worker would otherwise report the exit and go on to the next cell)."""
     try:
-        return _cell_job(cell, protocol, reused, phases)
+        return _cell_job(cell, protocol, reused, phases, device)
     except SystemExit as stop:
         os._exit(stop.code if isinstance(stop.code, int) else 1)
 
 
 @contextlib.contextmanager
 def _pool_results(todo: list[Cell], protocol: Protocol, workers: int, out: pathlib.Path,
-                  phases: bool) -> Iterator[Iterator[dict]]:
+                  phases: bool, device: str) -> Iterator[Iterator[dict]]:
     """The cells' results from a local process pool, as they finish. If the caller stops
-    early (SIGTERM, an error), the workers are terminated, each unwinding its own cell."""
+    early (SIGTERM, an error), the workers are terminated, each unwinding its own cell.
+    Workers are forked, or spawned where the cells use CUDA (a forked child cannot use CUDA
+    once its parent has)."""
     sys.stdout.flush()  # forked workers would write a copy of what is still buffered
     sys.stderr.flush()
-    pool = ProcessPoolExecutor(workers)
+    start = "spawn" if resolve_device(device).type == "cuda" else "fork"
+    pool = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context(start))
     futures = {pool.submit(_worker_cell_job, c, protocol, kept_source_model(out, c, protocol),
-                           phases): c for c in todo}
+                           phases, device): c for c in todo}
 
     def results():
         for future in as_completed(futures):
@@ -782,22 +810,31 @@ def _pool_results(todo: list[Cell], protocol: Protocol, workers: int, out: pathl
 
 @contextlib.contextmanager
 def _results(todo: list[Cell], protocol: Protocol, workers: int, ray_address: str | None,
-             out: pathlib.Path, phases: bool = False) -> Iterator[Iterator[dict]]:
+             out: pathlib.Path, phases: bool = False,
+             device: str = "auto") -> Iterator[Iterator[dict]]:
     """Every cell's result (or failure), from Ray, a process pool or this process. A cell
     whose arm plans with another arm's model gets that model if it is kept by then: when the
-    cell is submitted (pool, Ray) or starts (this process)."""
+    cell is submitted (pool, Ray) or starts (this process). On Ray, ``cuda`` (or ``cuda:N``)
+    gives each cell that computes on the device one GPU of the cluster, which the task sees
+    as ``cuda``; Ray hides the GPUs from the other tasks, so they, and every cell under
+    ``auto``, run on CPUs."""
     if ray_address is not None:  # results come back here, so nodes share no filesystem
-        jobs = [(c, protocol, kept_source_model(out, c, protocol), phases) for c in todo]
+        def on_gpu(cell):
+            return device.startswith("cuda") and _uses_device(cell, protocol)
+
+        jobs = [(c, protocol, kept_source_model(out, c, protocol), phases,
+                 "cuda" if on_gpu(c) else "cpu" if device.startswith("cuda") else device)
+                for c in todo]
         with contextlib.closing(ray_jobs.as_completed(
                 ray_address, _worker_cell_job, jobs,
                 on_error=lambda job, error: _failed(job[0], repr(error)),
-                worker_output=phases)) as results:
+                worker_output=phases, gpus=lambda job: 1 if on_gpu(job[0]) else 0)) as results:
             yield results
     elif workers > 1:
-        with _pool_results(todo, protocol, workers, out, phases) as results:
+        with _pool_results(todo, protocol, workers, out, phases, device) as results:
             yield results
     else:
-        yield (_cell_job(c, protocol, kept_source_model(out, c, protocol), phases)
+        yield (_cell_job(c, protocol, kept_source_model(out, c, protocol), phases, device)
                for c in todo)
 
 
@@ -824,11 +861,13 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,
         progress=print, agents: list[str] | None = None, budgets: list[int] | None = None,
-        only_seeds: list[int] | None = None, phases: bool = False) -> list[dict]:
+        only_seeds: list[int] | None = None, phases: bool = False,
+        device: str = "auto") -> list[dict]:
     """Run every missing cell (of ``agents``, ``budgets`` and ``only_seeds`` only, if given),
     then write the tables and the figure; returns all results. Two runs may share ``out``:
     cells are written atomically. ``phases``: each cell prints its phases (see
-    :func:`compute_cell`)."""
+    :func:`compute_cell`). ``device`` (:mod:`training.devices`) is checked here, before any
+    cell, unless the cells run on Ray (whose nodes may have GPUs this machine lacks)."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -844,6 +883,9 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     if unknown_seeds:
         raise ValueError(f"unknown seeds {sorted(unknown_seeds)}; --seeds {seeds} has seeds "
                          f"{_seed_ranges(range(seeds))} (raise --seeds for more)")
+    check_device_name(device)
+    if ray_address is None:
+        resolve_device(device)
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
@@ -866,7 +908,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     failures = []
     try:
         with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out,
-                                                  phases) as finished:
+                                          phases, device) as finished:
             for result in finished:
                 name = _cell_of(result).name
                 if "failed" in result:

@@ -22,9 +22,11 @@ class RayUnavailable(RuntimeError):
 
 def as_completed(address: str, function: Callable, jobs: Iterable[tuple],
                  on_error: Callable[[tuple, Exception], Any] | None = None,
-                 worker_output: bool = False) -> Iterator:
-    """Run ``function(*job)`` for every job as a one-CPU Ray task; yield each result as it
-    returns. A task that fails (an exception, its worker killed) raises here, or yields
+                 worker_output: bool = False,
+                 gpus: Callable[[tuple], float] | None = None) -> Iterator:
+    """Run ``function(*job)`` for every job as a one-CPU Ray task (holding ``gpus(job)``
+    GPUs as well, if given: Ray hides the GPUs from a task that asks for none); yield each
+    result as it returns. A task that fails (an exception, its worker killed) raises here, or yields
     ``on_error(job, error)`` so the other tasks go on. A Ray instance started here is shut
     down when the generator ends or is closed; ``worker_output``: it forwards what the
     workers print to this process's output (Ray's ``log_to_driver``)."""
@@ -39,7 +41,8 @@ def as_completed(address: str, function: Callable, jobs: Iterable[tuple],
                  log_to_driver=worker_output, runtime_env={"env_vars": env_vars})
     try:
         remote = ray.remote(num_cpus=1)(function)
-        pending = {remote.remote(*job): job for job in jobs}
+        pending = {remote.options(num_gpus=gpus(job) if gpus else 0).remote(*job): job
+                   for job in jobs}
         while pending:
             (done,), _ = ray.wait(list(pending), num_returns=1)
             job = pending.pop(done)

@@ -435,3 +435,22 @@ def test_run_acts_with_a_snapshot_and_names_its_files_after_it(tmp_path, capsys)
     assert main(base) == 0
     final = json.loads((run / "preference.json").read_text())
     assert final["mean"] != from_snapshot["mean"]  # each model's own latent
+
+
+@pytest.mark.parametrize("command", [
+    ["run", "testbed/MountainCar-v1", "--model", "MISSING"],
+    ["train", "testbed/MountainCar-v1", "--data", "MISSING", "--out", "OUT"],
+    ["experiment", "sample-efficiency", "--task", "mountain-car", "--out", "OUT"],
+])
+def test_a_device_is_checked_before_any_work(command, tmp_path, capsys):
+    import torch
+
+    command = [str(tmp_path / part) if part in ("MISSING", "OUT") else part for part in command]
+    with pytest.raises(SystemExit):
+        main([*command, "--device", "gpu"])
+    assert "device must be auto, cpu, cuda or cuda:N, got 'gpu'" in capsys.readouterr().err
+    if torch.cuda.is_available():
+        return
+    assert main([*command, "--device", "cuda"]) == 2  # refused before the missing model or data
+    assert "--device cuda: torch" in capsys.readouterr().err
+    assert not (tmp_path / "OUT").exists()

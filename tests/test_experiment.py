@@ -11,6 +11,7 @@ import sys
 import imageio.v3 as iio
 import numpy as np
 import pytest
+import torch
 
 from testbed.cli import main
 
@@ -43,12 +44,16 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
         ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
     replay = shlex.split(before["replay"])
     assert replay[:2] == ["testbed", "run"] and str(kept) in replay
+    planned_on = "cuda" if torch.cuda.is_available() else "cpu"  # --device auto
+    assert before["device"]["type"] == planned_on and dqn["device"] == {"type": "cpu"}
+    assert replay[replay.index("--device") + 1] == planned_on  # replayed where it ran
     capsys.readouterr()
     with contextlib.chdir(tmp_path):  # the replay writes under runs/replay, not in the kept folder
         assert main(replay[1:]) == 0
     replayed = json.loads(
         (tmp_path / "runs/replay/active-inference-1ep-seed0/run-summary.json").read_text())
     assert replayed["episodes"] == 2 and replayed["agent_seed"] == 0
+    assert replayed["device"] == before["device"]
     assert replayed["actions_sha256"] == before["actions_sha256"]  # it acted as the cell did
     assert sorted(p.name for p in kept.iterdir()) == sorted(
         ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
@@ -129,9 +134,13 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
                 "cell": f"{same}-1ep-seed1", "commit": fixed["provenance"]["commit"]}
             cell = Cell("mountain-car", "active-inference-plus-select", 1, 1)
             model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
-            assert model["evaluations"][str(selection["horizon"])]["cell"] == same + "-1ep-seed1"
+            known = model["evaluations"][str(selection["horizon"])]
+            assert known["cell"] == same + "-1ep-seed1"
+            assert known["device"] == fixed["device"]["type"]
+            # an evaluation on another device type is not taken (its rounding may differ)
+            elsewhere = {h: {**e, "device": "elsewhere"} for h, e in model["evaluations"].items()}
             acted = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"],
-                                 {**model, "evaluations": {}})  # acting it: the same actions
+                                 {**model, "evaluations": elsewhere})  # acting: the same actions
             assert "evaluation_from" not in acted
             assert {k: acted[k] for k in compared} == {k: fixed[k] for k in compared}
 
@@ -452,6 +461,47 @@ def test_pool_workers_print_each_cells_phases_unless_quiet(tmp_path, capfd):
     assert "training MlpPolicy" not in printed and "done dqn-state-1ep-seed1" in printed
 
 
+def test_cells_that_use_cuda_run_in_spawned_workers_and_forked_ones_otherwise(tmp_path,
+                                                                            monkeypatch, capsys):
+    from testbed import experiment
+
+    def inherited(*args, **kwargs):  # what a forked worker runs; a spawned one imports afresh
+        raise RuntimeError("forked")
+
+    monkeypatch.setattr(experiment, "run_dqn", inherited)
+    argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--workers", "2"]
+    assert main([*argv, "--device", "cpu", "--out", str(tmp_path / "a")]) == 2
+    assert "RuntimeError: forked" in capsys.readouterr().out
+    # as if this machine had a GPU: the workers are spawned, and resolve auto to the CPU
+    monkeypatch.setattr(experiment, "resolve_device", lambda name: torch.device("cuda"))
+    monkeypatch.setattr("testbed.cli._device", lambda name: torch.device("cuda"))
+    assert main([*argv, "--out", str(tmp_path / "b")]) == 0
+    assert len(list((tmp_path / "b" / "cells").glob("*.json"))) == 2
+
+
+def test_on_ray_a_gpu_is_asked_for_only_by_cells_that_compute_on_it(tmp_path, monkeypatch):
+    from testbed import experiment, ray_jobs
+
+    asked = {}
+
+    def submitted(address, function, jobs, on_error=None, worker_output=False, gpus=None):
+        asked.update({job[0].agent: (job[4], gpus(job)) for job in jobs})
+        yield from ()
+
+    monkeypatch.setattr(ray_jobs, "as_completed", submitted)
+    protocol = experiment.PROTOCOLS["mountain-car", "smoke"]
+    cells = [experiment.Cell("mountain-car", agent, 1, 0)
+             for agent in ("active-inference", "dqn-state")]
+    for device, expected in (("cuda:1", {"active-inference": ("cuda", 1),  # the task's one GPU
+                                         "dqn-state": ("cpu", 0)}),
+                             ("auto", {"active-inference": ("auto", 0),
+                                       "dqn-state": ("auto", 0)})):
+        with experiment._results(cells, protocol, 1, "local", tmp_path, device=device) as done:
+            assert list(done) == []
+        assert asked == expected
+
+
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
                                                                                monkeypatch):
     pytest.importorskip("ray")
@@ -510,16 +560,17 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
 
     run_dqn = experiment.run_dqn
 
-    def broken_for_seed_0(cell, protocol, say=experiment._silent):
+    def broken_for_seed_0(cell, protocol, say=experiment._silent, device="cpu"):
         if cell.seed == 0:
             raise RuntimeError("replay buffer exploded")
-        return run_dqn(cell, protocol, say)
+        return run_dqn(cell, protocol, say, device)
 
     monkeypatch.setattr(experiment, "run_dqn", broken_for_seed_0)
     out = tmp_path / "se"
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
-            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out)]
-    assert main([*argv, "--workers", "2"]) == 2  # the pool's workers are forked: patched too
+            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out),
+            "--device", "cpu"]  # CPU cells: the pool's workers are forked, so patched too
+    assert main([*argv, "--workers", "2"]) == 2
     captured = capsys.readouterr()
     assert "FAILED dqn-state-1ep-seed0: RuntimeError: replay buffer exploded" in captured.out
     assert "1 of 2 cells failed (dqn-state-1ep-seed0); the others are stored" in captured.err
@@ -588,13 +639,13 @@ def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
     script = """
 import os, pathlib, sys, time
 from testbed import experiment
-def slow_cell(cell, protocol, work, reused=None, say=None):
+def slow_cell(cell, protocol, work, reused=None, say=None, device="cpu"):
     (work / "data").write_bytes(b"x" * 1000)
     os.write(1, f"{os.getpid()} {work}\\n".encode())  # one write: the workers share the pipe
     time.sleep(120)
 experiment.run_active_inference = slow_cell  # forked pool workers inherit it
 experiment.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2]),
-               agents=["active-inference"], budgets=[1])
+               agents=["active-inference"], budgets=[1], device="cpu")  # forked, so patched
 """
     out = tmp_path / "se"
     scratch = tmp_path / "tmp"

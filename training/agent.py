@@ -6,6 +6,7 @@ built through the posterior from a demonstration and saved as a small JSON file.
 
 from __future__ import annotations
 
+import copy
 import json
 import pathlib
 
@@ -16,7 +17,14 @@ import torch
 from testbed import atomic  # stdlib only, as testbed.faults in the trainer
 from training.data import action_vectors
 from training.model import Gaussian, StateSpaceModel
-from training.planner import Plan, Planner, PlannerConfig, RiskMetric, discrete_policies
+from training.planner import (
+    Plan,
+    Planner,
+    PlannerConfig,
+    RiskMetric,
+    discrete_policies,
+    model_device,
+)
 
 
 def policies_for(action_space: gym.Space) -> tuple[torch.Tensor, list]:
@@ -179,9 +187,14 @@ def bayes_first_belief(model: StateSpaceModel, initial_states: torch.Tensor,
     initial states the belief effectively rests on, 1 / sum(w^2)."""
     log_weights = model.likelihood(initial_states).log_prob(
         prepared.expand(len(initial_states), *prepared.shape[1:]))
-    weights = torch.softmax(log_weights, 0)
+    weights = torch.softmax(log_weights, 0).cpu()  # the draw comes from a CPU generator
     index = torch.multinomial(weights, len(std), replacement=True, generator=generator)
-    return Gaussian(initial_states[index], std), float(1 / weights.square().sum())
+    return (Gaussian(initial_states[index.to(initial_states.device)], std),
+            float(1 / weights.square().sum()))
+
+
+def _on_cpu(gaussian: Gaussian) -> Gaussian:
+    return Gaussian(gaussian.mean.cpu(), gaussian.std.cpu())
 
 
 class ActiveInferenceAgent:
@@ -189,18 +202,30 @@ class ActiveInferenceAgent:
 
     def __init__(self, model: StateSpaceModel, preference: Gaussian, action_space: gym.Space,
                  config: PlannerConfig | None = None, seed: int = 0,
-                 metric: RiskMetric | None = None, initial_states: torch.Tensor | None = None):
+                 metric: RiskMetric | None = None, initial_states: torch.Tensor | None = None,
+                 device: str | torch.device | None = None):
         """``initial_states`` (E, S), e.g. :func:`initial_states_from_dataset`: the first
         belief is Bayes' rule on o_0 with them as the prior (resampled by the likelihood of
-        o_0), not the filter's q(s_0 | o_0); later steps filter as usual."""
+        o_0), not the filter's q(s_0 | o_0); later steps filter as usual.
+
+        ``device`` (default: where the model is) is where the agent filters and plans; a
+        model elsewhere is copied there, so the caller's stays where it was. Every draw comes
+        from the agent's seeded CPU generator, on any device; the filter's last step
+        (``last_posterior``, ``last_prior``) and ``last_plan`` are kept on the CPU."""
         if initial_states is not None and (initial_states.ndim != 2
                                            or initial_states.shape[1] != model.state_dim):
             raise ValueError(f"initial_states must be (E, {model.state_dim}), got "
                              f"{tuple(initial_states.shape)}")
-        self.initial_states = initial_states
+        self.device = torch.device(device) if device is not None else model_device(model)
+        if self.device.type == "cuda" and self.device.index is None:  # as parameters name it
+            self.device = torch.device("cuda", torch.cuda.current_device())
+        if model_device(model) != self.device:
+            model = copy.deepcopy(model).to(self.device)
+        self.initial_states = None if initial_states is None else initial_states.to(self.device)
         self.model = model.eval()
         self.config = config or PlannerConfig()
         self.policy_vectors, self.env_actions = policies_for(action_space)
+        self.policy_vectors = self.policy_vectors.to(self.device)
         self.generator = torch.Generator().manual_seed(seed)
         self.planner = Planner(model, self.policy_vectors, preference, self.config,
                                generator=self.generator, metric=metric)
@@ -209,7 +234,7 @@ class ActiveInferenceAgent:
 
     def reset(self) -> None:
         self.belief = None
-        self.previous_action = torch.zeros(1, self.model.action_size)
+        self.previous_action = torch.zeros(1, self.model.action_size, device=self.device)
         self.last_plan: Plan | None = None
         self.last_posterior: Gaussian | None = None  # for loggers: the filter's last step
         self.last_prior: Gaussian | None = None
@@ -221,18 +246,20 @@ class ActiveInferenceAgent:
         samples = self.config.samples
         first = self.belief is None
         if first:
-            self.belief = torch.zeros(samples, self.model.state_dim)
-        prepared = self.model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])
+            self.belief = torch.zeros(samples, self.model.state_dim, device=self.device)
+        prepared = self.model.prepare_observations(
+            torch.as_tensor(np.asarray(observation))[None].to(self.device))
         actions = self.previous_action.expand(samples, -1)
-        self.last_prior = None if first else self.model.transition(self.belief, actions)
+        prior = None if first else self.model.transition(self.belief, actions)
         posterior = self.model.posterior(self.belief, actions,
                                          prepared.expand(samples, *prepared.shape[1:]))
         if first and self.initial_states is not None:
             posterior, self.effective_starts = bayes_first_belief(
                 self.model, self.initial_states, prepared, posterior.std, self.generator)
-        self.last_posterior = posterior
-        self.belief = posterior.mean + posterior.std * torch.randn(
-            posterior.std.shape, generator=self.generator)
+        self.last_prior = None if prior is None else _on_cpu(prior)
+        self.last_posterior = _on_cpu(posterior)
+        noise = torch.randn(posterior.std.shape, generator=self.generator)
+        self.belief = posterior.mean + posterior.std * noise.to(self.device)
         self.last_plan = self.planner.plan(self.belief)
         choice = self.last_plan.action_index
         self.previous_action = self.policy_vectors[choice][None]

@@ -14,6 +14,10 @@ G weighted by softmax(-gamma G). All branches of one depth advance together, one
 transition call per imagined step, so a decision costs K x D transition calls whatever
 the numbers of policies and samples (a model's fused ``sample_rollout`` runs those K steps
 as plain matrix products).
+
+The tree is imagined on the device the model's parameters are on (a GPU for pixels); the
+random draws come from the planner's CPU generator whatever that device, so a seed imagines
+the same noise on either, and a :class:`Plan` is returned on the CPU for logs and pictures.
 """
 
 from __future__ import annotations
@@ -131,7 +135,7 @@ def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
     Uses the model's fused ``sample_rollout`` when it has one. The noise comes from
     ``generator`` (the planner's own), so that what a plan imagines does not depend on what
     else in the process drew from torch's global generator."""
-    noise = torch.randn((steps, *states.shape), generator=generator)
+    noise = torch.randn((steps, *states.shape), generator=generator).to(states.device)
     fused = getattr(model, "sample_rollout", None)
     if fused is not None:
         return fused(states, actions, steps, noise)
@@ -141,6 +145,13 @@ def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
         states = prior.mean + prior.std * noise[index]
         trajectory.append(states)
     return torch.stack(trajectory)
+
+
+def model_device(model) -> torch.device:
+    """Where ``model``'s parameters are (the CPU for a model without any)."""
+    parameters = getattr(model, "parameters", None)
+    first = next(iter(parameters()), None) if callable(parameters) else None
+    return torch.device("cpu") if first is None else first.device
 
 
 def _per_branch(values: torch.Tensor, branches: int) -> torch.Tensor:
@@ -186,10 +197,13 @@ class Planner:
                              f"a mean of {tuple(metric.mean.shape)} and a matrix of "
                              f"{tuple(metric.matrix.shape)}")
         self.model = model
-        self.policies = policies.float()
-        self.preference = preference
+        self.device = device = model_device(model)
+        self.policies = policies.float().to(device)
+        self.preference = preference = Gaussian(preference.mean.to(device),
+                                                preference.std.to(device))
         self.generator = generator
-        self.metric = metric
+        self.metric = metric = None if metric is None else RiskMetric(metric.mean.to(device),
+                                                                      metric.matrix.to(device))
         #: the preference where the risk is measured (the metric's coordinates, if any)
         self.risk_preference = preference if metric is None else Gaussian(
             metric(preference.mean[None])[0], preference.std)
@@ -200,15 +214,16 @@ class Planner:
 
     @torch.no_grad()
     def plan(self, belief: torch.Tensor) -> Plan:
-        """``belief`` (N, S) samples of the current state."""
+        """``belief`` (N, S) samples of the current state, on any device."""
         config, model = self.config, self.model
         policies = self.policies
         count = len(policies)
         if belief.ndim != 2:
             raise ValueError(f"belief must be (N, state_size) samples, got {tuple(belief.shape)}")
+        belief = belief.to(self.device)
         if len(belief) != config.samples:
             index = torch.randint(len(belief), (config.samples,), generator=self.generator)
-            belief = belief[index]
+            belief = belief[index.to(self.device)]
         states = belief[None]  # (branches, N, S)
         levels = []
         for _ in range(config.depth):
@@ -254,6 +269,7 @@ class Planner:
                 total = total + (weights * children).sum(1)
             level["G"] = total
             below = total
+        levels = [{key: value.cpu() for key, value in level.items()} for level in levels]
         root = levels[0]["G"]
         if config.selection == "argmin":
             choice = int(torch.argmin(root))
@@ -287,7 +303,8 @@ class Planner:
         if getattr(model, "is_image", False):
             spread = _sample_statistics(means, config.pixel_variance_floor)
         else:
-            observed = likelihood.sample(self.generator).reshape(shape)
+            noise = torch.randn(likelihood.std.shape, generator=self.generator)
+            observed = (likelihood.mean + likelihood.std * noise.to(self.device)).reshape(shape)
             spread = _sample_statistics(observed, 1e-12)
         variance = (spread.std**2).flatten(1).mean(1)
         return _gaussian_entropy(spread.std), means.mean(1), variance

@@ -24,6 +24,7 @@ from testbed import atomic  # stdlib only, as testbed.faults
 from testbed.faults import fault_point
 from training import LR_SCHEDULES
 from training.data import SequenceDataset
+from training.devices import resolve_device
 from training.model import (
     LossOptions,
     ModelConfig,
@@ -241,13 +242,14 @@ def train(
 ) -> dict:
     """Train (or continue) a model on the dataset in ``data_dir``; return the last metrics.
 
-    ``logger(step, metrics, model)`` is called at every logged step (``log_every``)."""
+    ``logger(step, metrics, model)`` is called at every logged step (``log_every``);
+    ``device`` is a :mod:`training.devices` name (default ``auto``)."""
+    device = resolve_device(device)
     run_dir = pathlib.Path(run_dir)
     dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root,
                               absorbing=train_config.absorbing)
     if len(dataset) == 0:
         raise ValueError(f"{data_dir} holds no sequences of length {train_config.sequence_length}")
-    device = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     checkpoint_path = run_dir / CHECKPOINT
     if checkpoint_path.exists() and not resume:
         raise CheckpointError(

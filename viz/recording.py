@@ -27,7 +27,7 @@ import rerun.blueprint as rrb
 import torch
 
 from training.model import Gaussian, StateSpaceModel
-from training.planner import Plan
+from training.planner import Plan, model_device
 from viz.video import strip as _strip
 
 JPEG_QUALITY = 85
@@ -149,11 +149,12 @@ class RunRecorder:
                 torch.distributions.Normal(summary.mean, summary.std),
                 torch.distributions.Normal(prior.mean, prior.std)).sum()
             self._log("belief/kl", rr.Scalars(float(kl)))
-        decoded = model.decode(agent.belief)
+        belief = agent.belief.cpu()  # the agent may plan on a GPU; this model is on the CPU
+        decoded = model.decode(belief)
         self._log_observation("posterior/observation", decoded.mean.mean(0),
                               decoded.mean.std(0) if not self.images else None)
         if self._imagined is None:
-            self._imagined = agent.belief.clone()
+            self._imagined = belief.clone()
         imagined = model.decode(self._imagined)
         self._log_observation("imagined/observation", imagined.mean.mean(0),
                               imagined.mean.std(0) if not self.images else None)
@@ -161,7 +162,7 @@ class RunRecorder:
             self.strips.append(_strip(_image(prepared), _image(decoded.mean.mean(0)),
                                       _image(imagined.mean.mean(0))))
         self._imagined = model.transition(
-            self._imagined, agent.previous_action.expand(len(self._imagined), -1)).sample()
+            self._imagined, agent.previous_action.cpu().expand(len(self._imagined), -1)).sample()
         if self._decisions % self.plan_every == 0 and agent.last_plan is not None:
             self.log_plan(agent.last_plan)
         self._decisions += 1
@@ -347,11 +348,12 @@ class TrainRecorder:
     def _reconstruct(self, model: StateSpaceModel) -> None:
         was_training = model.training
         model.eval()
-        observations = self.sequence["observations"][None]
-        rollout = model.observe(observations, self.sequence["actions"][None])
+        device = model_device(model)  # the model trains there; the pictures come back here
+        observations = self.sequence["observations"][None].to(device)
+        rollout = model.observe(observations, self.sequence["actions"][None].to(device))
         means = torch.stack([p.mean for p in rollout["posteriors"]], 1)[0]
-        decoded = model.decode(means).mean
-        targets = rollout["targets"][0]
+        decoded = model.decode(means).mean.cpu()
+        targets = rollout["targets"][0].cpu()
         if model.is_image:
             count = min(8, len(targets))
             real = np.concatenate([_image(t) for t in targets[:count]], axis=1)

@@ -1,0 +1,54 @@
+"""Where torch runs, as ``--device`` names it: ``auto`` (a GPU when torch sees one, else the
+CPU), ``cpu``, ``cuda`` or ``cuda:N``.
+
+Names are checked without importing torch (the CLI checks them before any work); torch is
+imported only to see whether a named GPU is there.
+"""
+
+from __future__ import annotations
+
+import re
+
+DEVICE_NAMES = "auto, cpu, cuda or cuda:N"
+_NAME = re.compile(r"auto|cpu|cuda(:\d+)?")
+
+
+def check_device_name(name: str) -> str:
+    """``name`` if it is one of :data:`DEVICE_NAMES`, else a ValueError saying so."""
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ValueError(f"device must be {DEVICE_NAMES}, got {name!r}")
+    return name
+
+
+def resolve_device(name=None):
+    """The ``torch.device`` for ``name`` (a name, a ``torch.device``, or None for ``auto``); a
+    GPU that torch does not see is refused with what it does see."""
+    import torch
+
+    name = check_device_name("auto" if name is None else str(name))
+    # device_count asks NVML where it can: unlike torch.cuda.is_available() it leaves this
+    # process free to fork workers that use CUDA themselves
+    count = torch.cuda.device_count()
+    if name == "auto":
+        return torch.device("cuda" if count else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda":
+        if count == 0:
+            build = (f"built for CUDA {torch.version.cuda}" if torch.version.cuda
+                     else "a CPU-only build")
+            raise ValueError(f"device {name}: torch {torch.__version__} ({build}) sees no CUDA "
+                             f"device on this machine; use cpu or auto")
+        if device.index is not None and device.index >= count:
+            raise ValueError(f"device {name}: torch sees {count} CUDA device"
+                             f"{'' if count == 1 else 's'} (cuda:0 to cuda:{count - 1})")
+    return device
+
+
+def describe_device(device) -> dict:
+    """What a result records of where it ran: the type, and a GPU's model."""
+    import torch
+
+    device = torch.device(device)
+    if device.type != "cuda":
+        return {"type": device.type}
+    return {"type": "cuda", "name": torch.cuda.get_device_name(device)}
