@@ -85,6 +85,8 @@ def test_an_agent_on_the_gpu_acts_as_on_the_cpu_and_leaves_the_callers_model_whe
 
 @needs_cuda
 def test_a_pixel_agent_plans_on_the_gpu_and_its_run_is_recorded(tmp_path):
+    pytest.importorskip("mujoco")  # scripts/gpu_check.sh may run without the simulator
+    pytest.importorskip("rerun")
     import tasks  # noqa: F401  (registers the ids)
     from training.agent import ActiveInferenceAgent
     from viz.recording import RunRecorder
