@@ -24,6 +24,7 @@ from training.planner import (
     RiskMetric,
     discrete_policies,
     model_device,
+    standard_normal,
 )
 
 
@@ -258,8 +259,8 @@ class ActiveInferenceAgent:
                 self.model, self.initial_states, prepared, posterior.std, self.generator)
         self.last_prior = None if prior is None else _on_cpu(prior)
         self.last_posterior = _on_cpu(posterior)
-        noise = torch.randn(posterior.std.shape, generator=self.generator)
-        self.belief = posterior.mean + posterior.std * noise.to(self.device)
+        noise = standard_normal(posterior.std.shape, self.generator, self.device)
+        self.belief = posterior.mean + posterior.std * noise
         self.last_plan = self.planner.plan(self.belief)
         choice = self.last_plan.action_index
         self.previous_action = self.policy_vectors[choice][None]

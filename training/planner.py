@@ -135,7 +135,7 @@ def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
     Uses the model's fused ``sample_rollout`` when it has one. The noise comes from
     ``generator`` (the planner's own), so that what a plan imagines does not depend on what
     else in the process drew from torch's global generator."""
-    noise = torch.randn((steps, *states.shape), generator=generator).to(states.device)
+    noise = standard_normal((steps, *states.shape), generator, states.device)
     fused = getattr(model, "sample_rollout", None)
     if fused is not None:
         return fused(states, actions, steps, noise)
@@ -145,6 +145,12 @@ def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
         states = prior.mean + prior.std * noise[index]
         trajectory.append(states)
     return torch.stack(trajectory)
+
+
+def standard_normal(shape, generator: torch.Generator | None, device) -> torch.Tensor:
+    """A standard-normal draw from ``generator`` (a CPU one), placed on ``device``: a seed
+    draws the same numbers whichever device the tree is imagined on."""
+    return torch.randn(shape, generator=generator).to(device)
 
 
 def model_device(model) -> torch.device:
@@ -303,8 +309,8 @@ class Planner:
         if getattr(model, "is_image", False):
             spread = _sample_statistics(means, config.pixel_variance_floor)
         else:
-            noise = torch.randn(likelihood.std.shape, generator=self.generator)
-            observed = (likelihood.mean + likelihood.std * noise.to(self.device)).reshape(shape)
+            noise = standard_normal(likelihood.std.shape, self.generator, self.device)
+            observed = (likelihood.mean + likelihood.std * noise).reshape(shape)
             spread = _sample_statistics(observed, 1e-12)
         variance = (spread.std**2).flatten(1).mean(1)
         return _gaussian_entropy(spread.std), means.mean(1), variance
