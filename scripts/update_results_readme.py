@@ -4,20 +4,26 @@ Run after `testbed experiment sample-efficiency ... --report` has rebuilt `resul
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
 `<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
 counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
-to be evaluated again) count neither as cells nor in the hours.
-The prose around them (what each new cell showed) is still written by hand.
+to be evaluated again) count neither as cells nor in the hours. Between the `<!-- runs -->`
+markers of results/README.md it writes, for each grid (mountain car and racing), how every
+stored cell was produced: grouped by arm, budget, the commit of the code that ran it and
+where its model and evaluation came from, with the seeds, minutes a cell and the day the
+cell was committed (from git: commit new cells before running this, or they read "not
+committed"). The prose around them (what each new cell showed) is still written by hand.
 """
 
 import json
 import re
+import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
 
-from testbed.experiment import PROTOCOLS, evaluated_before_resets
+from testbed.experiment import PROTOCOLS, evaluated_before_resets, seed_ranges
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
+GRIDS = {"mountain car": GRID, "racing": ROOT / "results" / "sample-efficiency-racing"}
 PROTOCOL = PROTOCOLS[("mountain-car", "paper")]
 SEEDS = 10
 GRID_CELLS = len(PROTOCOL.agents) * len(PROTOCOL.budgets) * SEEDS
@@ -25,6 +31,7 @@ ARMS = ["no", "one", "two", "three", "four", "five", "six", "seven", "eight", "n
     len(PROTOCOL.agents)] + " arms"
 MARKER_START = "<!-- sample-efficiency summary -->"
 MARKER_END = "<!-- /sample-efficiency summary -->"
+RUNS_START, RUNS_END = "<!-- runs -->", "<!-- /runs -->"
 
 
 def cell_table() -> str:
@@ -66,6 +73,60 @@ def summary_table() -> str:
     return "\n".join(lines)
 
 
+def committed_on(path: Path) -> str:
+    """The day git last committed ``path``, or "not committed" for a new, changed or
+    untracked file (or one outside a repository)."""
+    def git(*args: str) -> subprocess.CompletedProcess:
+        return subprocess.run(["git", *args, "--", path.name], cwd=path.parent,
+                              capture_output=True, text=True)
+    status = git("status", "--porcelain")
+    if status.returncode or status.stdout.strip():
+        return "not committed"
+    return git("log", "-1", "--format=%cs").stdout.strip() or "not committed"
+
+
+def arm_of(cell_name: str) -> str:
+    """``active-inference-plus-long-100ep-seed3`` -> ``active-inference-plus-long``."""
+    return re.sub(r"-\d+ep-seed\d+$", "", cell_name)
+
+
+def how_produced(cell: dict) -> tuple[str, str]:
+    """Where a cell's model and its evaluation came from, named by the source cell's arm."""
+    model = (f"the `{arm_of(cell['model_from'])}` cell's" if cell.get("model_from")
+             else "its own")
+    if cell.get("evaluation_from"):
+        evaluation = f"copied from the `{arm_of(cell['evaluation_from']['cell'])}` cell"
+    elif cell.get("evaluated_before_resets"):
+        evaluation = "acted again (protocol 2)"
+    else:
+        evaluation = "acted"
+    return model, evaluation
+
+
+def runs_table(grid: Path) -> str:
+    """One row per (arm, budget, code commit, model source, evaluation source) of stored cells."""
+    groups: dict[tuple, list[tuple[int, float, str]]] = defaultdict(list)
+    for path in sorted((grid / "cells").glob("*.json")):
+        cell = json.loads(path.read_text())
+        if evaluated_before_resets(cell):
+            continue
+        commit = cell.get("provenance", {}).get("commit")
+        code = commit[:7] if commit else "not recorded"
+        order = PROTOCOL.agents.index(cell["agent"]) if cell["agent"] in PROTOCOL.agents else 0
+        key = (order, cell["budget"], cell["agent"], code, *how_produced(cell))
+        groups[key].append((cell["seed"], cell["wall_seconds"] / 60, committed_on(path)))
+    lines = ["| agent | budget | seeds | code | model | evaluation | minutes a cell | committed |",
+             "| --- | ---: | --- | --- | --- | --- | ---: | --- |"]
+    for (_, budget, agent, code, model, evaluation), cells in sorted(groups.items()):
+        minutes = sorted(m for _, m, _ in cells)
+        span = (f"{minutes[0]:.0f}" if round(minutes[0]) == round(minutes[-1])
+                else f"{minutes[0]:.0f} to {minutes[-1]:.0f}")
+        days = sorted({day for _, _, day in cells})
+        lines.append(f"| `{agent}` | {budget:,} | {seed_ranges([s for s, _, _ in cells])} | "
+                     f"{code} | {model} | {evaluation} | {span} | {', '.join(days)} |")
+    return "\n".join(lines)
+
+
 def replace_between(text: str, start: str, end: str, body: str, where: Path) -> str:
     """Replace what lies between two marker lines; refuse if the markers are missing."""
     pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
@@ -84,6 +145,8 @@ def main() -> None:
     text = table.sub(lambda _: cell_table(), text, count=1)
     text = re.sub(r"\d+ of \d+ cells \(\w+ arms\)", f"{cells} of {GRID_CELLS} cells ({ARMS})",
                   text)
+    runs = "\n\n".join(f"{name}:\n\n{runs_table(grid)}" for name, grid in GRIDS.items())
+    text = replace_between(text, RUNS_START, RUNS_END, runs, results_readme)
     results_readme.write_text(text)
 
     readme = ROOT / "README.md"

@@ -882,7 +882,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     unknown_seeds = set(only_seeds or ()) - set(range(seeds))
     if unknown_seeds:
         raise ValueError(f"unknown seeds {sorted(unknown_seeds)}; --seeds {seeds} has seeds "
-                         f"{_seed_ranges(range(seeds))} (raise --seeds for more)")
+                         f"{seed_ranges(range(seeds))} (raise --seeds for more)")
     check_device_name(device)
     if ray_address is None:
         resolve_device(device)
@@ -989,7 +989,7 @@ def summarise(results: list[dict]) -> list[dict]:
     return rows
 
 
-def _seed_ranges(seeds: list[int]) -> str:
+def seed_ranges(seeds: list[int]) -> str:
     """``0 to 4, 7`` for [0, 1, 2, 3, 4, 7]."""
     runs: list[list[int]] = []
     for seed in sorted(seeds):
@@ -1011,7 +1011,7 @@ def markdown_table(results: list[dict]) -> str:
     for (budget, agent), by_seed in sorted(groups.items()):
         cells = [by_seed[seed] for seed in sorted(by_seed)]
         per_seed = " ".join(f"{c['success_rate']:.2f}" for c in cells)
-        lines.append(f"| {agent} | {budget:,} | {_seed_ranges(list(by_seed))} | {per_seed} | "
+        lines.append(f"| {agent} | {budget:,} | {seed_ranges(list(by_seed))} | {per_seed} | "
                      f"{statistics.mean(c['success_rate'] for c in cells):.3f} | "
                      f"{statistics.mean(c['mean_return'] for c in cells):.1f} |")
     return "\n".join(lines)

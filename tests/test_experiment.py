@@ -527,9 +527,9 @@ def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp
 
 
 def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_path, capsys):
-    from testbed.experiment import _seed_ranges
+    from testbed.experiment import seed_ranges
 
-    assert _seed_ranges([7, 0, 1, 2, 9, 10]) == "0 to 2, 7, 9 to 10"
+    assert seed_ranges([7, 0, 1, 2, 9, 10]) == "0 to 2, 7, 9 to 10"
     out = tmp_path / "se"
     base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
             "--out", str(out)]

@@ -1,0 +1,36 @@
+"""The generated account of how each committed experiment cell was produced."""
+
+import json
+import runpy
+
+script = runpy.run_path("scripts/update_results_readme.py")
+
+
+def test_cells_are_grouped_by_code_model_and_evaluation_and_protocol_1_is_left_out(tmp_path):
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    commit = {"provenance": {"commit": "abcdef0123"}, "evaluation_protocol": 2}
+
+    def store(agent, seed, minutes, **extra):
+        cell = {"task": "mountain-car", "agent": agent, "budget": 100, "seed": seed,
+                "wall_seconds": 60 * minutes, **commit, **extra}
+        (cells / f"{agent}-100ep-seed{seed}.json").write_text(json.dumps(cell))
+
+    store("active-inference-plus", 0, 20)
+    store("active-inference-plus", 1, 30)
+    store("active-inference-plus-long", 0, 25,
+          model_from="active-inference-plus-100ep-seed0")
+    store("active-inference-plus-select", 0, 0,
+          model_from="active-inference-plus-100ep-seed0",
+          evaluation_from={"cell": "active-inference-plus-long-100ep-seed0", "commit": "x"})
+    store("active-inference-plus", 2, 40, evaluation_protocol=1)  # waits: left out
+
+    rows = script["runs_table"](tmp_path).splitlines()[2:]
+    assert rows == [
+        "| `active-inference-plus` | 100 | 0 to 1 | abcdef0 | its own | acted | 20 to 30 "
+        "| not committed |",
+        "| `active-inference-plus-long` | 100 | 0 | abcdef0 | the `active-inference-plus` "
+        "cell's | acted | 25 | not committed |",
+        "| `active-inference-plus-select` | 100 | 0 | abcdef0 | the `active-inference-plus` "
+        "cell's | copied from the `active-inference-plus-long` cell | 0 | not committed |",
+    ]
