@@ -1042,27 +1042,29 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     rows = summarise(results)
     most_seeds = max((r["seeds"] for r in rows), default=0)
     labels_at = {}  # labels already at a point: the next is stacked above them
-    for agent in sorted({r["agent"] for r in rows}):
+    agents = sorted({r["agent"] for r in rows})
+    for position, agent in enumerate(agents):
         mine = [r for r in rows if r["agent"] == agent]
-        budgets = [r["budget"] for r in mine]
+        # arms side by side at each budget (a few percent apart on the log axis), so that
+        # equal scores and overlapping spreads stay readable as separate bars
+        dodge = 10 ** (0.025 * (position - (len(agents) - 1) / 2))
+        budgets = np.array([r["budget"] for r in mine]) * dodge
         mean = np.array([r[f"{key}_mean"] for r in mine])
         spread = np.array([r[f"{key}_std"] for r in mine])
-        (line,) = axis.plot(budgets, mean, marker="o", label=agent)
         low, high = mean - spread, mean + spread
         if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
-        axis.fill_between(budgets, low, high, alpha=0.2)
-        if len(budgets) == 1:  # a band needs two budgets: one budget's spread is a bar
-            axis.errorbar(budgets, mean, yerr=[mean - low, high - mean], fmt="none",
-                          ecolor=line.get_color(), capsize=4)
-        for row, value in zip(mine, mean, strict=True):  # a partial grid says so
+        bars = axis.errorbar(budgets, mean, yerr=[mean - low, high - mean], marker="o",
+                             capsize=3, elinewidth=1, label=agent)
+        colour = bars.lines[0].get_color()
+        for row, x, value in zip(mine, budgets, mean, strict=True):  # a partial grid says so
             if row["seeds"] < most_seeds:
                 point = (row["budget"], round(float(value), 2))
                 stacked = labels_at.setdefault(point, 0)
                 labels_at[point] += 1
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
-                              (row["budget"], value), textcoords="offset points",
-                              xytext=(5, 4 + 10 * stacked), fontsize=8, color=line.get_color())
+                              (x, value), textcoords="offset points",
+                              xytext=(5, 4 + 10 * stacked), fontsize=8, color=colour)
     axis.set_xscale("log")
     budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0
     axis.set_xticks(budgets_run, [f"{budget:,}" for budget in budgets_run])

@@ -695,6 +695,29 @@ def test_the_figure_shows_the_seeds_spread_of_an_arm_run_at_one_budget(tmp_path)
     assert flat.shape == spread.shape and (flat != spread).any()
 
 
+def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    points = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        points.extend(tuple(line.get_xdata()) for line in figure.axes[0].lines
+                      if line.get_marker() == "o")
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    cells = [{"agent": agent, "budget": budget, "seed": 0, "success_rate": 0.5,
+              "mean_return": -100.0}
+             for agent in ("dqn-state", "dqn-stack4") for budget in (10, 100)]
+    write_figure(cells, tmp_path / "figure.png", "mountain-car")
+    assert len(points) == 2 and points[0] != points[1]  # one series an arm, not overlaid
+    for first, second in zip(*points, strict=True):
+        assert first != second and abs(first / second - 1) < 0.2  # beside, near its budget
+
+
 def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
     import matplotlib.figure
 
