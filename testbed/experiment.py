@@ -1062,9 +1062,11 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
                 point = (row["budget"], round(float(value), 2))
                 stacked = labels_at.setdefault(point, 0)
                 labels_at[point] += 1
+                # stacked upwards, or downwards from a point near the top, inside the axes
+                rise = -12 - 10 * stacked if key == "success" and value > 0.8 else 4 + 10 * stacked
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
                               (x, value), textcoords="offset points",
-                              xytext=(5, 4 + 10 * stacked), fontsize=8, color=colour)
+                              xytext=(5, rise), fontsize=8, color=colour)
     axis.set_xscale("log")
     budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0
     axis.set_xticks(budgets_run, [f"{budget:,}" for budget in budgets_run])
