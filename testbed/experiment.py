@@ -1041,7 +1041,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     figure, axis = plt.subplots(figsize=(7.5, 4), dpi=120)
     rows = summarise(results)
     most_seeds = max((r["seeds"] for r in rows), default=0)
-    labels_at = {}  # labels already at a point: the next is stacked above them
+    labels_at = {}  # labels already at a point: the next is stacked beside them
     agents = sorted({r["agent"] for r in rows})
     for position, agent in enumerate(agents):
         mine = [r for r in rows if r["agent"] == agent]
