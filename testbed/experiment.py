@@ -1041,7 +1041,10 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     figure, axis = plt.subplots(figsize=(7.5, 4), dpi=120)
     rows = summarise(results)
     most_seeds = max((r["seeds"] for r in rows), default=0)
-    labels_at = {}  # labels already at a point: the next is stacked beside them
+    labels_at = {}  # budget -> values of the labels there: a label near one is stacked beside it
+    means = [r[f"{key}_mean"] for r in rows]
+    span = 1.0 if key == "success" or not means else max(float(np.ptp(means)), 1.0)
+    near = 0.06 * span  # labels closer than this on the value axis would overlap
     agents = sorted({r["agent"] for r in rows})
     for position, agent in enumerate(agents):
         mine = [r for r in rows if r["agent"] == agent]
@@ -1059,9 +1062,9 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         colour = bars.lines[0].get_color()
         for row, x, value in zip(mine, budgets, mean, strict=True):  # a partial grid says so
             if row["seeds"] < most_seeds:
-                point = (row["budget"], round(float(value), 2))
-                stacked = labels_at.setdefault(point, 0)
-                labels_at[point] += 1
+                labelled = labels_at.setdefault(row["budget"], [])
+                stacked = sum(abs(value - other) < near for other in labelled)
+                labelled.append(value)
                 # stacked upwards, or downwards from a point near the top, inside the axes
                 rise = -12 - 10 * stacked if key == "success" and value > 0.8 else 4 + 10 * stacked
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",

@@ -718,6 +718,28 @@ def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypat
         assert first != second and abs(first / second - 1) < 0.2  # beside, near its budget
 
 
+def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    offsets = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        offsets.extend(text.xyann[1] for text in figure.axes[0].texts)
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    full = [{"agent": "dqn-state", "budget": 10, "seed": seed, "success_rate": 0.0,
+             "mean_return": -200.0} for seed in range(3)]
+    partial = [{"agent": agent, "budget": 10, "seed": 0, "success_rate": rate,
+                "mean_return": -150.0}
+               for agent, rate in (("dqn-stack4", 0.74), ("active-inference", 0.75))]
+    write_figure(full + partial, tmp_path / "figure.png", "mountain-car")
+    assert len(offsets) == 2 and offsets[0] != offsets[1]  # 0.74 and 0.75: not on one another
+
+
 def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
     import matplotlib.figure
 
