@@ -4,12 +4,14 @@ Run after `testbed experiment sample-efficiency ... --report` has rebuilt `resul
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
 `<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
 counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
-to be evaluated again) count neither as cells nor in the hours. Between the `<!-- runs -->`
-markers of results/README.md it writes, for each grid (mountain car and racing), how every
-stored cell was produced: grouped by arm, budget, the commit of the code that ran it and
-where its model and evaluation came from, with the seeds, minutes a cell and the day the
-cell was committed (from git: commit new cells before running this, or they read "not
-committed"). The prose around them (what each new cell showed) is still written by hand.
+to be evaluated again) count neither as cells nor in the hours. Between the `<!-- not run -->`
+(and `<!-- racing not run -->`) markers of README.md it lists the cells not run yet.
+Between the `<!-- runs -->` markers of results/README.md it writes, for each grid (mountain
+car and racing), how every stored cell was produced: grouped by arm, budget, the commit of
+the code that ran it and where its model and evaluation came from, with the seeds, minutes a
+cell and the day the cell was committed (from git: commit new cells before running this, or
+they read "not committed"). The prose around them (what each new cell showed) is still
+written by hand.
 """
 
 import json
@@ -32,6 +34,9 @@ ARMS = ["no", "one", "two", "three", "four", "five", "six", "seven", "eight", "n
 MARKER_START = "<!-- sample-efficiency summary -->"
 MARKER_END = "<!-- /sample-efficiency summary -->"
 RUNS_START, RUNS_END = "<!-- runs -->", "<!-- /runs -->"
+NOT_RUN = {"mountain car": ("<!-- not run -->", "<!-- /not run -->", PROTOCOL),
+           "racing": ("<!-- racing not run -->", "<!-- /racing not run -->",
+                      PROTOCOLS[("racing", "paper")])}
 
 
 def cell_table() -> str:
@@ -127,6 +132,28 @@ def runs_table(grid: Path) -> str:
     return "\n".join(lines)
 
 
+def not_run(grid: Path, protocol=PROTOCOL) -> str:
+    """The paper grid's cells with no stored protocol-2 result, one line per budget: each arm
+    with the seeds it lacks (``all ten seeds`` when it lacks them all)."""
+    stored = set()
+    for path in (grid / "cells").glob("*.json"):
+        cell = json.loads(path.read_text())
+        if not evaluated_before_resets(cell):
+            stored.add((cell["agent"], cell["budget"], cell["seed"]))
+    lines = []
+    for budget in protocol.budgets:
+        arms = []
+        for agent in protocol.agents:
+            missing = [s for s in range(SEEDS) if (agent, budget, s) not in stored]
+            if missing:
+                seeds = ("all ten seeds" if len(missing) == SEEDS else
+                         f"seed{'s' if len(missing) > 1 else ''} {seed_ranges(missing)}")
+                arms.append(f"`{agent}` {seeds}")
+        if arms:
+            lines.append(f"- {budget:,} episodes: " + "; ".join(arms))
+    return "\n".join(lines) or "- nothing: every cell is stored"
+
+
 def replace_between(text: str, start: str, end: str, body: str, where: Path) -> str:
     """Replace what lies between two marker lines; refuse if the markers are missing."""
     pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
@@ -151,6 +178,8 @@ def main() -> None:
 
     readme = ROOT / "README.md"
     text = replace_between(readme.read_text(), MARKER_START, MARKER_END, summary_table(), readme)
+    for name, (start, end, protocol) in NOT_RUN.items():
+        text = replace_between(text, start, end, not_run(GRIDS[name], protocol), readme)
     text = re.sub(r"\d+ of \d+ mountain-car cells\s+\(\w+ arms\)",
                   f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS})", text)
     readme.write_text(text)

@@ -34,3 +34,38 @@ def test_cells_are_grouped_by_code_model_and_evaluation_and_protocol_1_is_left_o
         "| `active-inference-plus-select` | 100 | 0 | abcdef0 | the `active-inference-plus` "
         "cell's | copied from the `active-inference-plus-long` cell | 0 | not committed |",
     ]
+
+
+def test_not_run_lists_each_budgets_missing_seeds_and_counts_protocol_1_cells_as_missing(tmp_path):
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    protocol = script["PROTOCOL"]
+    first, second = protocol.agents[:2]
+    for agent in protocol.agents:
+        for budget in protocol.budgets:
+            for seed in range(10):
+                if (agent, budget) == (first, 10) and seed in (3, 7, 8):
+                    continue
+                if (agent, budget) == (second, 10):
+                    continue
+                cell = {"agent": agent, "budget": budget, "seed": seed,
+                        "evaluation_protocol": 1 if (agent, budget, seed) == (first, 100, 5)
+                        else 2}
+                (cells / f"{agent}-{budget}ep-seed{seed}.json").write_text(json.dumps(cell))
+
+    assert script["not_run"](tmp_path).splitlines() == [
+        f"- 10 episodes: `{first}` seeds 3, 7 to 8; `{second}` all ten seeds",
+        f"- 100 episodes: `{first}` seed 5",
+    ]
+
+
+def test_not_run_says_so_when_the_grid_is_whole(tmp_path):
+    (tmp_path / "cells").mkdir()
+    protocol = script["PROTOCOL"]
+    for agent in protocol.agents:
+        for budget in protocol.budgets:
+            for seed in range(10):
+                cell = {"agent": agent, "budget": budget, "seed": seed, "evaluation_protocol": 2}
+                (tmp_path / "cells" / f"{agent}-{budget}ep-seed{seed}.json").write_text(
+                    json.dumps(cell))
+    assert script["not_run"](tmp_path) == "- nothing: every cell is stored"
