@@ -5,7 +5,9 @@ Run after `testbed experiment sample-efficiency ... --report` has rebuilt `resul
 `<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
 counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
 to be evaluated again) count neither as cells nor in the hours. Between the `<!-- not run -->`
-(and `<!-- racing not run -->`) markers of README.md it lists the cells not run yet.
+(and `<!-- racing not run -->`) markers of README.md it lists the cells not run yet, and
+between the `<!-- plus family at 10 episodes -->` markers of results/README.md the plus,
+long and select arms at 10 episodes seed by seed.
 Between the `<!-- runs -->` markers of results/README.md it writes, for each grid (mountain
 car and racing), how every stored cell was produced: grouped by arm, budget, the commit of
 the code that ran it and where its model and evaluation came from, with the seeds, minutes a
@@ -154,6 +156,49 @@ def not_run(grid: Path, protocol=PROTOCOL) -> str:
     return "\n".join(lines) or "- nothing: every cell is stored"
 
 
+PLUS = "active-inference-plus"
+PLUS_TABLE_START, PLUS_TABLE_END = "<!-- plus family at 10 episodes -->", "<!-- /plus family -->"
+
+
+def plus_family_table(grid: Path, budget: int) -> str:
+    """Seed by seed at ``budget``: the plus, long and select arms' success (and mean steps),
+    the K the select arm chose on its eight starts, and how well the shared model trained."""
+    def stored(agent: str, seed: int) -> dict | None:
+        path = grid / "cells" / f"{agent}-{budget}ep-seed{seed}.json"
+        cell = json.loads(path.read_text()) if path.is_file() else None
+        return None if cell is None or evaluated_before_resets(cell) else cell
+
+    def scored(result: dict) -> str:
+        return f"{result['success_rate']:.2f} in {result['mean_steps']:.0f}"
+
+    def starts(score: dict, episodes: int) -> str:
+        reached = round(score["success_rate"] * episodes)
+        return f"{reached} of {episodes}" + (f" in {score['mean_steps']:.0f}" if reached else "")
+
+    lines = ["| seed | plus (K=15) | long (K=20) | select: K chosen, 8 starts at K=15 / K=20 "
+             "| select | final loss | imagined-demonstration error |",
+             "| --- | ---: | ---: | --- | ---: | ---: | ---: |"]
+    for seed in range(SEEDS):
+        plus, long, select = (stored(PLUS + arm, seed) for arm in ("", "-long", "-select"))
+        if plus is None:
+            continue
+        chosen = select_entry = "not run"
+        if select:
+            selection = select["horizon_selection"]
+            chosen = f"{selection['horizon']}: " + " / ".join(
+                starts(selection["scores"][k], selection["episodes"])
+                for k in sorted(selection["scores"], key=int))
+            source = select.get("evaluation_from", {}).get("cell")
+            select_entry = f"{select['success_rate']:.2f} " + (
+                f"(the {arm_of(source).removeprefix(PLUS).strip('-') or 'plus'} cell's)"
+                if source else "(acted)")
+        lines.append(f"| {seed} | {scored(plus)} | {scored(long) if long else 'not run'} | "
+                     f"{chosen} | {select_entry} | "
+                     f"{plus['training']['final_loss']:.0f} | "
+                     f"{plus['imagined_demonstration']['final_mse']:.3f} |")
+    return "\n".join(lines)
+
+
 def replace_between(text: str, start: str, end: str, body: str, where: Path) -> str:
     """Replace what lies between two marker lines; refuse if the markers are missing."""
     pattern = re.compile(re.escape(start) + r".*?" + re.escape(end), re.S)
@@ -174,6 +219,8 @@ def main() -> None:
                   text)
     runs = "\n\n".join(f"{name}:\n\n{runs_table(grid)}" for name, grid in GRIDS.items())
     text = replace_between(text, RUNS_START, RUNS_END, runs, results_readme)
+    text = replace_between(text, PLUS_TABLE_START, PLUS_TABLE_END, plus_family_table(GRID, 10),
+                           results_readme)
     results_readme.write_text(text)
 
     readme = ROOT / "README.md"

@@ -69,3 +69,32 @@ def test_not_run_says_so_when_the_grid_is_whole(tmp_path):
                 (tmp_path / "cells" / f"{agent}-{budget}ep-seed{seed}.json").write_text(
                     json.dumps(cell))
     assert script["not_run"](tmp_path) == "- nothing: every cell is stored"
+
+
+def test_the_plus_family_table_reads_each_seeds_three_arms_and_skips_seeds_without_a_plus_cell(
+        tmp_path):
+    cells = tmp_path / "cells"
+    cells.mkdir()
+    model = {"training": {"final_loss": -300.4}, "imagined_demonstration": {"final_mse": 0.0512}}
+
+    def store(agent, seed, success, steps, **extra):
+        cell = {"agent": agent, "budget": 10, "seed": seed, "success_rate": success,
+                "mean_steps": steps, "evaluation_protocol": 2, **model, **extra}
+        (cells / f"{agent}-10ep-seed{seed}.json").write_text(json.dumps(cell))
+
+    store("active-inference-plus", 0, 0.22, 171.2)
+    store("active-inference-plus-long", 0, 1.0, 91.0)
+    selection = {"horizon": 20, "episodes": 8,
+                 "scores": {"20": {"success_rate": 1.0, "mean_steps": 88.0},
+                            "15": {"success_rate": 0.0, "mean_steps": 200.0}}}
+    store("active-inference-plus-select", 0, 1.0, 91.0, horizon_selection=selection,
+          evaluation_from={"cell": "active-inference-plus-long-10ep-seed0"})
+    store("active-inference-plus", 1, 0.99, 120.0)
+    store("active-inference-plus-long", 2, 1.0, 90.0)  # no plus cell for seed 2: no row
+
+    rows = script["plus_family_table"](tmp_path, 10).splitlines()[2:]
+    assert rows == [
+        "| 0 | 0.22 in 171 | 1.00 in 91 | 20: 0 of 8 / 8 of 8 in 88 | 1.00 (the long cell's) "
+        "| -300 | 0.051 |",
+        "| 1 | 0.99 in 120 | not run | not run | not run | -300 | 0.051 |",
+    ]
