@@ -1063,12 +1063,15 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         for row, x, value in zip(mine, budgets, mean, strict=True):  # a partial grid says so
             if row["seeds"] < most_seeds:
                 labelled = labels_at.setdefault(row["budget"], [])
-                stacked = sum(abs(value - other) < near for other in labelled)
+                close = [other for other in labelled if abs(value - other) < near]
                 labelled.append(value)
-                # stacked upwards, or downwards from a point near the top, inside the axes
-                rise = -12 - 10 * stacked if key == "success" and value > 0.8 else 4 + 10 * stacked
+                # stacked a line apart from the first close label's point (not from its own,
+                # which may lie a little below), upwards or, near the top, downwards
+                anchor, stacked = (close[0] if close else value), len(close)
+                rise = (-12 - 10 * stacked if key == "success" and anchor > 0.8
+                        else 4 + 10 * stacked)
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
-                              (x, value), textcoords="offset points",
+                              (x, anchor), textcoords="offset points",
                               xytext=(5, rise), fontsize=8, color=colour)
     axis.set_xscale("log")
     budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0

@@ -723,21 +723,24 @@ def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypa
 
     from testbed.experiment import write_figure
 
-    offsets = []
+    boxes = []
     save = matplotlib.figure.Figure.savefig
 
     def recording_savefig(figure, *args, **kwargs):
-        offsets.extend(text.xyann[1] for text in figure.axes[0].texts)
+        renderer = figure.canvas.get_renderer()
+        boxes.extend(text.get_window_extent(renderer) for text in figure.axes[0].texts)
         return save(figure, *args, **kwargs)
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
-    full = [{"agent": "dqn-state", "budget": 10, "seed": seed, "success_rate": 0.0,
-             "mean_return": -200.0} for seed in range(3)]
-    partial = [{"agent": agent, "budget": 10, "seed": 0, "success_rate": rate,
-                "mean_return": -150.0}
-               for agent, rate in (("dqn-stack4", 0.74), ("active-inference", 0.75))]
-    write_figure(full + partial, tmp_path / "figure.png", "mountain-car")
-    assert len(offsets) == 2 and offsets[0] != offsets[1]  # 0.74 and 0.75: not on one another
+    full = [{"agent": "dqn-state", "budget": budget, "seed": seed, "success_rate": 0.0,
+             "mean_return": -200.0} for seed in range(3) for budget in (10, 10000)]
+    for first, second in ((0.75, 0.74), (0.77, 0.74), (0.74, 0.77)):  # the last two overlapped
+        boxes.clear()
+        partial = [{"agent": agent, "budget": 10, "seed": 0, "success_rate": rate,
+                    "mean_return": -150.0}
+                   for agent, rate in (("active-inference", first), ("dqn-stack4", second))]
+        write_figure(full + partial, tmp_path / "figure.png", "mountain-car")
+        assert len(boxes) == 2 and not boxes[0].overlaps(boxes[1]), (first, second)
 
 
 def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
