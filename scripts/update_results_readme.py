@@ -134,14 +134,17 @@ def runs_table(grid: Path) -> str:
     return "\n".join(lines)
 
 
+def protocol_2_cells(grid: Path) -> dict[tuple[str, int, int], dict]:
+    """The grid's stored cells that the tables hold, by (agent, budget, seed)."""
+    cells = (json.loads(path.read_text()) for path in (grid / "cells").glob("*.json"))
+    return {(cell["agent"], cell["budget"], cell["seed"]): cell for cell in cells
+            if not evaluated_before_resets(cell)}
+
+
 def not_run(grid: Path, protocol=PROTOCOL) -> str:
     """The paper grid's cells with no stored protocol-2 result, one line per budget: each arm
     with the seeds it lacks (``all ten seeds`` when it lacks them all)."""
-    stored = set()
-    for path in (grid / "cells").glob("*.json"):
-        cell = json.loads(path.read_text())
-        if not evaluated_before_resets(cell):
-            stored.add((cell["agent"], cell["budget"], cell["seed"]))
+    stored = protocol_2_cells(grid)
     lines = []
     for budget in protocol.budgets:
         arms = []
@@ -163,11 +166,6 @@ PLUS_TABLE_START, PLUS_TABLE_END = "<!-- plus family at 10 episodes -->", "<!-- 
 def plus_family_table(grid: Path, budget: int) -> str:
     """Seed by seed at ``budget``: the plus, long and select arms' success (and mean steps),
     the K the select arm chose on its eight starts, and how well the shared model trained."""
-    def stored(agent: str, seed: int) -> dict | None:
-        path = grid / "cells" / f"{agent}-{budget}ep-seed{seed}.json"
-        cell = json.loads(path.read_text()) if path.is_file() else None
-        return None if cell is None or evaluated_before_resets(cell) else cell
-
     def scored(result: dict) -> str:
         return f"{result['success_rate']:.2f} in {result['mean_steps']:.0f}"
 
@@ -178,8 +176,10 @@ def plus_family_table(grid: Path, budget: int) -> str:
     lines = ["| seed | plus (K=15) | long (K=20) | select: K chosen, 8 starts at K=15 / K=20 "
              "| select | final loss | imagined-demonstration error |",
              "| --- | ---: | ---: | --- | ---: | ---: | ---: |"]
+    stored = protocol_2_cells(grid)
     for seed in range(SEEDS):
-        plus, long, select = (stored(PLUS + arm, seed) for arm in ("", "-long", "-select"))
+        plus, long, select = (stored.get((PLUS + arm, budget, seed))
+                              for arm in ("", "-long", "-select"))
         if plus is None:
             continue
         chosen = select_entry = "not run"
