@@ -1046,6 +1046,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     span = 1.0 if key == "success" or not means else max(float(np.ptp(means)), 1.0)
     near = 0.06 * span  # labels closer than this on the value axis would overlap
     agents = sorted({r["agent"] for r in rows})
+    last_budget = max((r["budget"] for r in rows), default=0)
     for position, agent in enumerate(agents):
         mine = [r for r in rows if r["agent"] == agent]
         # arms side by side at each budget (a few percent apart on the log axis), so that
@@ -1070,9 +1071,12 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
                 anchor, stacked = (close[0] if close else value), len(close)
                 rise = (-12 - 10 * stacked if key == "success" and anchor > 0.8
                         else 4 + 10 * stacked)
+                # left of a point at the largest budget, or it runs out of the axes
+                leftwards = row["budget"] == last_budget
                 axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
                               (x, anchor), textcoords="offset points",
-                              xytext=(5, rise), fontsize=8, color=colour)
+                              xytext=(-5 if leftwards else 5, rise),
+                              ha="right" if leftwards else "left", fontsize=8, color=colour)
     axis.set_xscale("log")
     budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0
     axis.set_xticks(budgets_run, [f"{budget:,}" for budget in budgets_run])

@@ -743,6 +743,36 @@ def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypa
         assert len(boxes) == 2 and not boxes[0].overlaps(boxes[1]), (first, second)
 
 
+def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp_path,
+                                                                          monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    placed = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        renderer = figure.canvas.get_renderer()
+        axis = figure.axes[0]
+        placed.extend((text.get_window_extent(renderer), axis.get_window_extent(renderer))
+                      for text in axis.texts)
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    cells = [{"agent": agent, "budget": budget, "seed": seed, "success_rate": 0.75,
+              "mean_return": -100.0}
+             for agent in ("active-inference", "dqn-state") for budget in (10, 10000)
+             for seed in range(3)]
+    partial = [cell for cell in cells  # dqn-state, the rightmost arm, at 10,000: two seeds
+               if not (cell["agent"] == "dqn-state" and cell["budget"] == 10000
+                       and cell["seed"] == 2)]
+    write_figure(partial, tmp_path / "figure.png", "mountain-car")
+    assert len(placed) == 1
+    label, axes = placed[0]
+    assert axes.x0 <= label.x0 and label.x1 <= axes.x1, (label, axes)
+
+
 def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
     import matplotlib.figure
 
