@@ -718,36 +718,10 @@ def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypat
         assert first != second and abs(first / second - 1) < 0.2  # beside, near its budget
 
 
-def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypatch):
+def _recorded_labels(monkeypatch) -> list:
+    """Filled, as each figure is saved, with its labels' rendered boxes, each beside the
+    box of the axes."""
     import matplotlib.figure
-
-    from testbed.experiment import write_figure
-
-    boxes = []
-    save = matplotlib.figure.Figure.savefig
-
-    def recording_savefig(figure, *args, **kwargs):
-        renderer = figure.canvas.get_renderer()
-        boxes.extend(text.get_window_extent(renderer) for text in figure.axes[0].texts)
-        return save(figure, *args, **kwargs)
-
-    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
-    full = [{"agent": "dqn-state", "budget": budget, "seed": seed, "success_rate": 0.0,
-             "mean_return": -200.0} for seed in range(3) for budget in (10, 10000)]
-    for first, second in ((0.75, 0.74), (0.77, 0.74), (0.74, 0.77)):  # the last two overlapped
-        boxes.clear()
-        partial = [{"agent": agent, "budget": 10, "seed": 0, "success_rate": rate,
-                    "mean_return": -150.0}
-                   for agent, rate in (("active-inference", first), ("dqn-stack4", second))]
-        write_figure(full + partial, tmp_path / "figure.png", "mountain-car")
-        assert len(boxes) == 2 and not boxes[0].overlaps(boxes[1]), (first, second)
-
-
-def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp_path,
-                                                                          monkeypatch):
-    import matplotlib.figure
-
-    from testbed.experiment import write_figure
 
     placed = []
     save = matplotlib.figure.Figure.savefig
@@ -760,6 +734,30 @@ def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp
         return save(figure, *args, **kwargs)
 
     monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    return placed
+
+
+def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypatch):
+    from testbed.experiment import write_figure
+
+    placed = _recorded_labels(monkeypatch)
+    full = [{"agent": "dqn-state", "budget": budget, "seed": seed, "success_rate": 0.0,
+             "mean_return": -200.0} for seed in range(3) for budget in (10, 10000)]
+    for first, second in ((0.75, 0.74), (0.77, 0.74), (0.74, 0.77)):  # the last two overlapped
+        placed.clear()
+        partial = [{"agent": agent, "budget": 10, "seed": 0, "success_rate": rate,
+                    "mean_return": -150.0}
+                   for agent, rate in (("active-inference", first), ("dqn-stack4", second))]
+        write_figure(full + partial, tmp_path / "figure.png", "mountain-car")
+        boxes = [label for label, _ in placed]
+        assert len(boxes) == 2 and not boxes[0].overlaps(boxes[1]), (first, second)
+
+
+def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp_path,
+                                                                          monkeypatch):
+    from testbed.experiment import write_figure
+
+    placed = _recorded_labels(monkeypatch)
     cells = [{"agent": agent, "budget": budget, "seed": seed, "success_rate": 0.75,
               "mean_return": -100.0}
              for agent in ("active-inference", "dqn-state") for budget in (10, 10000)
