@@ -78,12 +78,16 @@ def test_truncated_corrupted_and_foreign_checkpoints_are_refused_and_left_alone(
 
 
 def test_experiment_killed_between_cells_resumes_to_the_same_results(tmp_path):
+    # an arm that trains and keeps its model, one that plans with that model, and DQN; the kill
+    # after two cells leaves the second budget's model to be trained by the resumed run
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
-            "--seeds", "1"]
+            "--seeds", "1",
+            "--agents", "active-inference-plus,active-inference-plus-long,dqn-state"]
     straight, killed = tmp_path / "straight", tmp_path / "killed"
     assert _cli(*argv, "--out", str(straight)).returncode == 0
     assert _cli(*argv, "--out", str(killed), fault="experiment-cell:2").returncode == -9
-    assert len(list((killed / "cells").glob("*.json"))) == 2
+    assert sorted(p.name for p in (killed / "cells").glob("*.json")) == [
+        "active-inference-plus-1ep-seed0.json", "active-inference-plus-long-1ep-seed0.json"]
     assert not list((killed / "cells").glob(".*"))  # no half-written cell
     assert _cli(*argv, "--out", str(killed)).returncode == 0
 
