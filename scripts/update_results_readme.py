@@ -124,7 +124,12 @@ def runs_table(grid: Path) -> str:
         groups[key].append((cell["seed"], cell["wall_seconds"] / 60, committed_on(path)))
     lines = ["| agent | budget | seeds | code | model | evaluation | minutes a cell | committed |",
              "| --- | ---: | --- | --- | --- | --- | ---: | --- |"]
-    for (_, budget, agent, code, model, evaluation), cells in sorted(groups.items()):
+    def first_seed_order(group):  # rows of one arm and budget in the order of their seeds
+        (order, budget, *_), cells = group
+        return order, budget, min(seed for seed, _, _ in cells)
+
+    for (_, budget, agent, code, model, evaluation), cells in sorted(groups.items(),
+                                                                     key=first_seed_order):
         minutes = sorted(m for _, m, _ in cells)
         span = (f"{minutes[0]:.0f}" if round(minutes[0]) == round(minutes[-1])
                 else f"{minutes[0]:.0f} to {minutes[-1]:.0f}")
