@@ -36,7 +36,6 @@ def test_cells_are_grouped_by_code_model_and_evaluation_and_protocol_1_is_left_o
     ]
 
 
-
 def test_an_arms_rows_follow_their_seeds_not_their_commits(tmp_path):
     cells = tmp_path / "cells"
     cells.mkdir()
@@ -48,6 +47,7 @@ def test_an_arms_rows_follow_their_seeds_not_their_commits(tmp_path):
     rows = script["runs_table"](tmp_path).splitlines()[2:]
     assert [row.split(" | ")[2:4] for row in rows] == [
         ["0", "ffff000"], ["1", "0000fff"], ["2", "8888888"]]
+
 
 def test_not_run_lists_each_budgets_missing_seeds_and_counts_protocol_1_cells_as_missing(tmp_path):
     cells = tmp_path / "cells"
