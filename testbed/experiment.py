@@ -1087,8 +1087,11 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     axis.set_ylabel("success rate" if key == "success" else "mean return")
     axis.set_title(f"sample efficiency, {task}: mean \u00b1 std over {most_seeds} seeds "
                    "unless marked", fontsize=10)
-    # beside the axes, not over them: with six arms no corner of the plot is free of points
-    axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8, frameon=False)
+    if rows:  # beside the axes, not over them: with six arms no corner is free of points
+        axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8, frameon=False)
+    else:  # every cell failed or waits to be evaluated again: say so, not an empty frame
+        axis.text(0.5, 0.5, "no finished cells yet", transform=axis.transAxes, ha="center",
+                  va="center", color="grey")
     figure.tight_layout()
     with atomic.replacing(path, suffix=".png") as temporary:
         figure.savefig(temporary, bbox_inches="tight")

@@ -790,3 +790,15 @@ def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatc
               "mean_return": -100.0} for budget in (2, 10, 1000, 10000)]
     write_figure(cells, tmp_path / "figure.png", "mountain-car")
     assert labels == [(["2", "10", "1,000", "10,000"], 0)]  # not 2x10^0 and 10^3
+
+
+def test_the_figure_of_no_finished_cells_says_so(tmp_path, monkeypatch):
+    import warnings
+
+    from testbed.experiment import write_figure
+
+    placed = _recorded_labels(monkeypatch)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # not matplotlib's "no artists with labels" warning
+        write_figure([], tmp_path / "figure.png", "mountain-car")
+    assert (tmp_path / "figure.png").is_file() and len(placed) == 1
