@@ -1085,8 +1085,8 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
         axis.set_ylim(-0.05, 1.05)
     axis.set_xlabel("training episodes")
     axis.set_ylabel("success rate" if key == "success" else "mean return")
-    axis.set_title(f"sample efficiency, {task}: mean \u00b1 std over {most_seeds} seeds "
-                   "unless marked", fontsize=10)
+    subtitle = f": mean \u00b1 std over {most_seeds} seeds unless marked" if rows else ""
+    axis.set_title(f"sample efficiency, {task}{subtitle}", fontsize=10)
     if rows:  # beside the axes, not over them: with six arms no corner is free of points
         axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8, frameon=False)
     else:  # every cell failed or waits to be evaluated again: say so, not an empty frame

@@ -795,10 +795,21 @@ def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatc
 def test_the_figure_of_no_finished_cells_says_so(tmp_path, monkeypatch):
     import warnings
 
+    import matplotlib.figure
+
     from testbed.experiment import write_figure
 
-    placed = _recorded_labels(monkeypatch)
+    drawn = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        axis = figure.axes[0]
+        drawn.append((axis.get_title(), [text.get_text() for text in axis.texts]))
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
     with warnings.catch_warnings():
         warnings.simplefilter("error")  # not matplotlib's "no artists with labels" warning
         write_figure([], tmp_path / "figure.png", "mountain-car")
-    assert (tmp_path / "figure.png").is_file() and len(placed) == 1
+    assert (tmp_path / "figure.png").is_file()
+    assert drawn == [("sample efficiency, mountain-car", ["no finished cells yet"])]
