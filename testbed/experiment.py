@@ -865,9 +865,10 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
         device: str = "auto") -> list[dict]:
     """Run every missing cell (of ``agents``, ``budgets`` and ``only_seeds`` only, if given),
     then write the tables and the figure; returns all results. Two runs may share ``out``:
-    cells are written atomically. ``phases``: each cell prints its phases (see
-    :func:`compute_cell`). ``device`` (:mod:`training.devices`) is checked here, before any
-    cell, unless the cells run on Ray (whose nodes may have GPUs this machine lacks)."""
+    cells are written atomically, the tables by one run at a time. ``phases``: each cell
+    prints its phases (see :func:`compute_cell`). ``device`` (:mod:`training.devices`) is
+    checked here, before any cell, unless the cells run on Ray (whose nodes may have GPUs
+    this machine lacks)."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -965,11 +966,27 @@ def unretried_failures(out: pathlib.Path) -> list[str]:
 def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one), those to
     be evaluated again left out (:func:`evaluated_before_resets`); returns them."""
-    stored = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
-    results = [result for result in stored if not evaluated_before_resets(result)]
-    write_tables(results, out)
-    write_figure(results, out / "figure.png", task)
+    with _one_report_at_a_time(out):
+        stored = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+        results = [result for result in stored if not evaluated_before_resets(result)]
+        write_tables(results, out)
+        write_figure(results, out / "figure.png", task)
     return results
+
+
+@contextlib.contextmanager
+def _one_report_at_a_time(out: pathlib.Path) -> Iterator[None]:
+    """Holds an exclusive lock on ``out/cells`` (released when the process dies): of two runs
+    sharing ``out`` whose cells finish together, the one that writes the tables last has
+    read every cell, the other's as well."""
+    import fcntl
+
+    folder = os.open(out / "cells", os.O_RDONLY)
+    try:
+        fcntl.flock(folder, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(folder)
 
 
 def summarise(results: list[dict]) -> list[dict]:

@@ -3,10 +3,12 @@
 import contextlib
 import csv
 import json
+import os
 import pathlib
 import shlex
 import subprocess
 import sys
+import threading
 
 import imageio.v3 as iio
 import numpy as np
@@ -813,3 +815,24 @@ def test_the_figure_of_no_finished_cells_says_so(tmp_path, monkeypatch):
         write_figure([], tmp_path / "figure.png", "mountain-car")
     assert (tmp_path / "figure.png").is_file()
     assert drawn == [("sample efficiency, mountain-car", ["no finished cells yet"])]
+
+
+def test_a_report_waits_for_one_that_another_run_is_writing(tmp_path):
+    import fcntl
+
+    from testbed.experiment import report
+
+    (tmp_path / "cells").mkdir()
+    cell = {"task": "mountain-car", "agent": "dqn-state", "budget": 10, "seed": 0,
+            "success_rate": 0.5, "mean_return": -150.0, "mean_steps": 150.0,
+            "wall_seconds": 60.0}
+    (tmp_path / "cells" / "dqn-state-10ep-seed0.json").write_text(json.dumps(cell))
+    other_run = os.open(tmp_path / "cells", os.O_RDONLY)
+    fcntl.flock(other_run, fcntl.LOCK_EX)  # as a run sharing the folder does while it reports
+    reporting = threading.Thread(target=report, args=(tmp_path, "mountain-car"))
+    reporting.start()
+    reporting.join(1.0)
+    assert reporting.is_alive() and not (tmp_path / "results.csv").exists()
+    os.close(other_run)
+    reporting.join(60)
+    assert not reporting.is_alive() and "dqn-state" in (tmp_path / "results.csv").read_text()
