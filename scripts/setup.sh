@@ -8,10 +8,6 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 
-need_root() {  # run a system command as root, or print it and fail
-    if [ "$(id -u)" = 0 ]; then "$@"; else
-        echo "error: missing system packages; run:  sudo $*" >&2; exit 1; fi
-}
 
 if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
     echo "error: $PYTHON must be Python >= 3.11 (set PYTHON=/path/to/python3.11)" >&2; exit 1
@@ -31,9 +27,14 @@ if ! "$PYTHON" -c 'import ensurepip, venv' 2>/dev/null; then
     missing="$missing python3-venv"
 fi
 if [ -n "$missing" ]; then
+    if [ "$(id -u)" != 0 ]; then  # both commands, so that the first is not the last one shown
+        echo "error: missing system packages:$missing; run:" >&2
+        echo "  sudo apt-get update && sudo apt-get install -y$missing" >&2
+        exit 1
+    fi
     echo "installing system packages:$missing"
-    need_root apt-get update -qq
-    need_root env DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing
+    apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq $missing
 fi
 
 stamp="$VENV/.aif-testbed-installed"
