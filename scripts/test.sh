@@ -3,4 +3,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
-exec .venv/bin/python -m pytest -q "$@"
+# one worker a core (the tests are single-threaded), local Ray instances one at a time
+exec .venv/bin/python -m pytest -q -n logical --dist loadgroup "$@"

@@ -504,6 +504,7 @@ def test_on_ray_a_gpu_is_asked_for_only_by_cells_that_compute_on_it(tmp_path, mo
         assert asked == expected
 
 
+@pytest.mark.xdist_group("ray")  # one local Ray instance at a time on a machine
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
                                                                                monkeypatch):
     pytest.importorskip("ray")

@@ -267,6 +267,7 @@ def test_dataset_info_and_render(reference, tmp_path, capsys):
     assert "no image observations" in capsys.readouterr().err
 
 
+@pytest.mark.xdist_group("ray")  # one local Ray instance at a time on a machine
 def test_ray_on_a_local_instance_gives_the_same_dataset(reference, tmp_path):
     pytest.importorskip("ray")
     directory = tmp_path / "ray"
