@@ -8,7 +8,6 @@ cd "$(dirname "$0")/.."
 VENV=${VENV:-.venv}
 PYTHON=${PYTHON:-python3}
 
-
 if ! "$PYTHON" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
     echo "error: $PYTHON must be Python >= 3.11 (set PYTHON=/path/to/python3.11)" >&2; exit 1
 fi

@@ -830,10 +830,12 @@ def test_a_report_waits_for_one_that_another_run_is_writing(tmp_path):
     (tmp_path / "cells" / "dqn-state-10ep-seed0.json").write_text(json.dumps(cell))
     other_run = os.open(tmp_path / "cells", os.O_RDONLY)
     fcntl.flock(other_run, fcntl.LOCK_EX)  # as a run sharing the folder does while it reports
-    reporting = threading.Thread(target=report, args=(tmp_path, "mountain-car"))
+    reporting = threading.Thread(target=report, args=(tmp_path, "mountain-car"), daemon=True)
     reporting.start()
-    reporting.join(1.0)
-    assert reporting.is_alive() and not (tmp_path / "results.csv").exists()
-    os.close(other_run)
+    try:
+        reporting.join(1.0)
+        assert reporting.is_alive() and not (tmp_path / "results.csv").exists()
+    finally:  # a failed check must not leave the report waiting
+        os.close(other_run)
     reporting.join(60)
     assert not reporting.is_alive() and "dqn-state" in (tmp_path / "results.csv").read_text()
