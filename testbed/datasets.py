@@ -298,7 +298,13 @@ def _base_metadata(request: GenerationRequest) -> dict:
 
     import testbed
 
-    env = _make_env(request)
+    try:
+        env = _make_env(request)
+    except (TypeError, ValueError, gym.error.Error) as error:
+        raise DatasetError(
+            f"cannot make {request.env_id} with {request.env_kwargs or 'no keyword arguments'}: "
+            f"{error}"
+        ) from error
     spec = env.spec
     metadata = {
         "dataset_id": f"testbed/{request.env_id.split('/')[-1].rsplit('-v', 1)[0]}-"
@@ -342,6 +348,8 @@ def prepare(
     if resume and overwrite:
         raise DatasetError("--resume and --overwrite exclude each other")
     record = directory / "generation.json"
+    if directory.exists() and not directory.is_dir():
+        raise DatasetError(f"{directory} is a file; --out names the dataset's folder")
     if directory.exists() and any(directory.iterdir()):
         if resume:
             if not record.is_file():
@@ -431,8 +439,9 @@ def generate(
     request.validate()
     if not isinstance(workers, int) or workers < 1:
         raise DatasetError(f"--workers must be a positive integer, got {workers!r}")
+    metadata = _base_metadata(request)  # makes the env: bad kwargs fail before prepare()
     prepare(directory, request, resume=resume, overwrite=overwrite)
-    writer = DatasetWriter(directory, request, _base_metadata(request))
+    writer = DatasetWriter(directory, request, metadata)
     writer.publish_ready()  # what a previous run finished is visible at once
     todo = [i for i in range(request.episodes) if not _shard_dir(directory, i).is_dir()]
     start = time.perf_counter()

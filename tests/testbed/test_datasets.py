@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import shutil
 import subprocess
 import sys
 
@@ -230,6 +231,29 @@ def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
     assert not (tmp_path / "data").exists()
 
 
+def test_bad_environment_arguments_are_refused_before_an_overwrite_deletes_anything(
+        reference, tmp_path):
+    kept = tmp_path / "kept"
+    shutil.copytree(reference, kept)
+    before = sorted(p.relative_to(kept) for p in kept.rglob("*"))
+    for kwargs in ({"obs_mode": "lidar"}, {"bogus": 1}):
+        request = dataclasses.replace(REQUEST, env_kwargs=kwargs)
+        with pytest.raises(datasets.DatasetError, match="cannot make testbed/MountainCar-v1"):
+            datasets.generate(kept, request, overwrite=True)
+        with pytest.raises(datasets.DatasetError, match="cannot make"):
+            datasets.generate(tmp_path / "fresh", request)
+    assert sorted(p.relative_to(kept) for p in kept.rglob("*")) == before
+    assert not (tmp_path / "fresh").exists()  # no generation.json holding the bad request
+
+
+def test_a_file_named_as_the_output_folder_is_refused(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    with pytest.raises(datasets.DatasetError, match="is a file"):
+        datasets.generate(blocker, REQUEST, overwrite=True)
+    assert blocker.read_text() == "x"
+
+
 def test_unwritable_folder_gives_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -238,8 +262,6 @@ def test_unwritable_folder_gives_a_clear_error(tmp_path):
 
 
 def test_corrupted_and_truncated_datasets_are_reported(reference, tmp_path, capsys):
-    import shutil
-
     broken = tmp_path / "broken"
     shutil.copytree(reference, broken)
     (broken / "metadata.json").write_text("{not json")
