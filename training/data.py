@@ -199,7 +199,7 @@ class SequenceDataset(torch.utils.data.Dataset):
                             int(self._ends[index]))
         window_obs = np.zeros((self.length, *observations.shape[1:]), dtype=observations.dtype)
         window_act = np.zeros((self.length, actions.shape[1]), dtype=np.float32)
-        recorded = min(size, end - start)
+        recorded = max(0, min(size, end - start))  # 0: the window lies wholly past the end
         window_obs[:recorded] = observations[start : start + recorded]
         window_act[:recorded] = actions[start : start + recorded]
         if recorded < size:  # absorbing steps: the last observation, whatever is done

@@ -110,3 +110,11 @@ def test_terminated_episodes_can_be_held_at_their_goal(synthetic, tmp_path):
     assert len(plain) == 4 + 1 + 7
     with pytest.raises(ValueError, match="absorbing must be a number of steps >= 0"):
         SequenceDataset(synthetic, 5, cache_root=tmp_path, absorbing=-1)
+
+
+def test_a_goal_held_longer_than_the_window_gives_windows_wholly_at_the_goal(synthetic, tmp_path):
+    data = SequenceDataset(synthetic, 5, cache_root=tmp_path, absorbing=8, episodes=[1])
+    assert len(data) == 4 + 8 - 5 + 1
+    windows = [data[i]["observations"][:, 0].tolist() for i in range(len(data))]
+    assert windows[0] == [100, 101, 102, 103, 103]
+    assert windows[3:] == [[103] * 5] * 5  # starting at or after the last frame: all held
