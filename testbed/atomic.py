@@ -22,7 +22,8 @@ _UMASK = _umask()  # read once, at import: os.umask cannot be read without setti
 @contextlib.contextmanager
 def replacing(path, suffix: str = "") -> Iterator[str]:
     """Yield a temporary file name beside ``path`` to write to; it replaces ``path`` when the
-    block ends without error, and is removed otherwise. ``suffix`` keeps writers that choose
+    block ends without error (its bytes synced before the rename, the folder after it), and
+    is removed otherwise. ``suffix`` keeps writers that choose
     the format by extension (matplotlib, imageio) working."""
     path = pathlib.Path(path)
     handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
@@ -30,11 +31,20 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
     os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide results from others
     try:
         yield temporary
+        _sync_file(temporary)  # the bytes reach the disk before the rename can
         os.replace(temporary, path)
         _sync_directory(path.parent)
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
+
+
+def _sync_file(name: str) -> None:
+    descriptor = os.open(name, os.O_RDONLY)
+    try:
+        os.fsync(descriptor)
+    finally:
+        os.close(descriptor)
 
 
 def _sync_directory(folder: pathlib.Path) -> None:
@@ -47,12 +57,9 @@ def _sync_directory(folder: pathlib.Path) -> None:
 
 
 def write_bytes(path, data: bytes) -> None:
-    """Write ``data`` to ``path`` atomically: its bytes are synced before the rename, and
-    the folder after it."""
-    with replacing(path) as temporary, open(temporary, "wb") as file:
-        file.write(data)
-        file.flush()
-        os.fsync(file.fileno())
+    """Write ``data`` to ``path`` atomically (see :func:`replacing`)."""
+    with replacing(path) as temporary:
+        pathlib.Path(temporary).write_bytes(data)
 
 
 def write_text(path, text: str) -> None:

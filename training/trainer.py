@@ -281,13 +281,15 @@ def train(
                 "--resume must use the model configuration of the run "
                 f"(saved: {payload['model_config']})"
             )
+        _check_resumed_settings(json.loads(payload["train_config"]), train_config)
         model.load_state_dict(payload["model"])
         optimiser.load_state_dict(payload["optimiser"])
         sampler.set_state(payload["sampler_rng"])
         torch.set_rng_state(payload["torch_rng"])
         step = int(payload["step"])
         _truncate_metrics(run_dir / METRICS, step)
-    (run_dir / "config.json").write_text(
+    atomic.write_text(
+        run_dir / "config.json",
         json.dumps(
             {
                 "model": model_config.to_json(),
@@ -377,7 +379,8 @@ def train(
         if train_config.snapshot_every and step % train_config.snapshot_every == 0:
             (run_dir / "snapshots").mkdir(exist_ok=True)
             checkpoint()
-            shutil.copyfile(checkpoint_path, run_dir / "snapshots" / f"step-{step:08d}.pt")
+            with atomic.replacing(run_dir / "snapshots" / f"step-{step:08d}.pt") as temporary:
+                shutil.copyfile(checkpoint_path, temporary)
     checkpoint()
     if bar:
         bar.close()
@@ -391,4 +394,23 @@ def _truncate_metrics(path: pathlib.Path, step: int) -> None:
     kept = [
         line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step
     ]
-    path.write_text("".join(line + "\n" for line in kept))
+    atomic.write_text(path, "".join(line + "\n" for line in kept))
+
+
+#: settings a resumed run may change: how long it runs and what it logs, not what it learns
+RESUMABLE_SETTINGS = ("steps", "minutes", "log_every", "checkpoint_every", "snapshot_every")
+
+
+def _check_resumed_settings(saved: dict, train_config: TrainConfig) -> None:
+    """Refuse a resume whose training settings differ from the run's, bar its length and
+    logging: anything else would give weights no uninterrupted run gives."""
+    fixed = set(saved) - set(RESUMABLE_SETTINGS)
+    if train_config.lr_schedule == "cosine":
+        fixed.add("steps")  # the schedule anneals over ``steps``: a new length changes each rate
+    current = train_config.to_json()
+    changed = sorted(k for k in fixed if saved.get(k) != current.get(k))
+    if changed:
+        raise CheckpointError(
+            "--resume must repeat the run's training settings; "
+            + ", ".join(f"{k} was {saved.get(k)!r}, now {current.get(k)!r}" for k in changed)
+        )

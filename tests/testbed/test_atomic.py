@@ -34,3 +34,20 @@ def test_the_rename_is_synced_to_the_disk_with_the_bytes(tmp_path, monkeypatch):
     atomic.write_text(tmp_path / "cell.json", "{}")
     assert [stat.S_ISREG(m) for m in synced] == [True, False]  # the file, then its folder
     assert stat.S_ISDIR(synced[1])
+
+
+def test_a_file_written_by_name_is_synced_before_it_replaces_the_old(tmp_path, monkeypatch):
+    """Writers handed only the temporary's name (torch.save, matplotlib) get their bytes
+    synced too, so a power loss cannot leave an empty checkpoint under the real name."""
+    import stat
+
+    events = []
+    fsync, replace = os.fsync, os.replace
+    monkeypatch.setattr(os, "fsync", lambda fd: events.append(
+        "file" if stat.S_ISREG(os.fstat(fd).st_mode) else "folder") or fsync(fd))
+    monkeypatch.setattr(os, "replace", lambda a, b: events.append("rename") or replace(a, b))
+    with atomic.replacing(tmp_path / "checkpoint.pt") as temporary:
+        with open(temporary, "wb") as file:
+            file.write(b"weights")
+    assert events == ["file", "rename", "folder"]
+    assert (tmp_path / "checkpoint.pt").read_bytes() == b"weights"

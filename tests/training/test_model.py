@@ -1,5 +1,6 @@
 """The state-space model, its free-energy loss and the trainer's checkpoints."""
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -120,6 +121,27 @@ def test_resume_is_bit_exact(vector_dataset, tmp_path):
         ]
 
     assert losses("split") == losses("straight")
+
+
+def test_resume_refuses_changed_training_settings_and_keeps_the_run(vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 10
+    run = tmp_path / "run"
+    train(vector_dataset, run, model_config, train_config, cache_root=tmp_path)
+    saved = {name: (run / name).read_bytes() for name in ("checkpoint.pt", "config.json")}
+    for change in ({"seed": 1}, {"learning_rate": 1e-2}, {"absorbing": 2}, {"batch_size": 3}):
+        changed = dataclasses.replace(train_config, steps=20, **change)
+        with pytest.raises(CheckpointError, match=f"{next(iter(change))} was"):
+            train(vector_dataset, run, model_config, changed, cache_root=tmp_path, resume=True)
+        assert {name: (run / name).read_bytes() for name in saved} == saved
+    cosine = dataclasses.replace(train_config, lr_schedule="cosine")
+    train(vector_dataset, tmp_path / "cosine", model_config, cosine, cache_root=tmp_path)
+    with pytest.raises(CheckpointError, match="steps was 10, now 20"):
+        train(vector_dataset, tmp_path / "cosine", model_config,
+              dataclasses.replace(cosine, steps=20), cache_root=tmp_path, resume=True)
+    longer = dataclasses.replace(train_config, steps=20, log_every=5, minutes=5.0)
+    assert train(vector_dataset, run, model_config, longer, cache_root=tmp_path,
+                 resume=True)["step"] == 20
 
 
 def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actions():
