@@ -97,6 +97,37 @@ def _positive(text: str) -> int:
     return value
 
 
+def _count(text: str) -> int:
+    """An integer >= 0 (0 usually switches the feature off)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
+def _finite(low: float, *, above: bool):
+    """A parser of finite floats > ``low`` (``above``) or >= ``low``; nan and inf refused."""
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            value = math.nan
+        if not math.isfinite(value) or (value <= low if above else value < low):
+            raise argparse.ArgumentTypeError(
+                f"expected a finite number {'>' if above else '>='} {low:g}, got {text!r}")
+        return value
+
+    return parse
+
+
+_positive_float = _finite(0, above=True)  # minutes, frames per second
+_weight = _finite(0, above=False)  # weights and bounds where 0 means off
+
+
 def _counts_from_zero(what: str, example: str):
     """A parser of ``0,40,120`` -> (0, 40, 120), sorted and unique, for ``what``."""
 
@@ -300,9 +331,15 @@ def cmd_train(args) -> None:
     recorded = _dataset_env_id(args.data)
     if recorded is not None and recorded != env_id:
         raise CommandError(f"{args.data} was recorded from {recorded}, not {env_id}")
-    import minari
+    from testbed import datasets
 
-    space = minari.MinariDataset(args.data).observation_space
+    try:
+        space = datasets.open_dataset(args.data).observation_space
+    except datasets.DatasetError as error:
+        raise CommandError(str(error)) from error
+    if (pathlib.Path(args.out) / trainer.CHECKPOINT).exists() and not args.resume:
+        raise CommandError(f"{args.out} already holds a run; pass --resume to continue it or "
+                           "choose another --out")  # before --rrd truncates a recording
     try:
         model_config, train_config = trainer.preset(args.preset, space)
     except TypeError as error:
@@ -318,21 +355,13 @@ def cmd_train(args) -> None:
         if getattr(args, name) is not None:
             setattr(train_config, name, getattr(args, name))
     train_config.snapshot_every = args.snapshot_every
-    if args.absorbing < 0:
-        raise CommandError(f"--absorbing is a number of steps >= 0, got {args.absorbing}")
     train_config.absorbing = args.absorbing
     if args.lr_schedule == "cosine" and not args.steps:
         raise CommandError("--lr-schedule cosine anneals over --steps: give --steps "
                            "(a run stopped by --minutes alone would not decay)")
     train_config.lr_schedule = args.lr_schedule
-    if args.overshooting < 0 or args.overshooting_weight < 0:
-        raise CommandError("--overshooting is a horizon >= 0 and --overshooting-weight a "
-                           f"weight >= 0, got {args.overshooting} and {args.overshooting_weight}")
     train_config.overshooting = args.overshooting
     train_config.overshooting_weight = args.overshooting_weight
-    if not (args.clip_grad_norm >= 0 and math.isfinite(args.clip_grad_norm)):
-        raise CommandError(f"--clip-grad-norm is a gradient norm > 0, or 0 for no clipping; "
-                           f"got {args.clip_grad_norm}")
     train_config.clip_grad_norm = args.clip_grad_norm
     if args.recurrent_size is not None:
         model_config.recurrent_size = args.recurrent_size
@@ -771,9 +800,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--env", action="append", help="environment id (repeatable)")
     sub.add_argument("--steps", type=_positive, default=2000, help="steps per repeat")
     sub.add_argument("--repeats", type=_positive, default=5)
-    sub.add_argument("--memory-resets", type=int, default=10_000,
+    sub.add_argument("--memory-resets", type=_count, default=10_000,
                      help="resets (each with a render) for the memory row; 0 skips it")
-    sub.add_argument("--dataset-episodes", type=int, default=60,
+    sub.add_argument("--dataset-episodes", type=_count, default=60,
                      help="pixel episodes for the generate rows (1 and 2 workers); 0 skips them")
     sub.add_argument("--training", action="store_true",
                      help="also time training steps per preset (sequences/s)")
@@ -823,7 +852,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("directory")
     sub.add_argument("--episode", type=int, default=0)
     sub.add_argument("--out", required=True)
-    sub.add_argument("--fps", type=float, default=30.0)
+    sub.add_argument("--fps", type=_positive_float, default=30.0)
     sub.set_defaults(run=cmd_dataset_render)
 
     from training import LR_SCHEDULES, PRESETS
@@ -836,7 +865,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--out", required=True, help="run folder")
     sub.add_argument("--preset", choices=PRESETS, default="paper")
     sub.add_argument("--steps", type=_positive, help="optimiser steps (default: the preset's)")
-    sub.add_argument("--minutes", type=float, help="stop after this many minutes")
+    sub.add_argument("--minutes", type=_positive_float, help="stop after this many minutes")
     sub.add_argument("--seed", type=int, default=0)
     sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
     sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
@@ -845,25 +874,26 @@ def build_parser() -> argparse.ArgumentParser:
                      help="record losses and periodic reconstructions for Rerun")
     sub.add_argument("--recurrent-size", type=_positive, metavar="H",
                      help="an LSTM transition of H units (the paper's warehouse model)")
-    sub.add_argument("--absorbing", type=int, default=0, metavar="STEPS",
+    sub.add_argument("--absorbing", type=_count, default=0, metavar="STEPS",
                      help="hold each episode that reached its goal at its last observation "
                           "for STEPS more steps, so the model learns the goal is absorbing "
                           "(beyond the paper; 0, the default, trains on the data as recorded)")
-    sub.add_argument("--overshooting", type=int, default=0, metavar="H",
+    sub.add_argument("--overshooting", type=_count, default=0, metavar="H",
                      help="add to eq. 8 the fit of observations imagined H steps open loop, "
                           "as the planner imagines them (beyond the paper; 0: off)")
-    sub.add_argument("--overshooting-weight", type=float, default=1.0, metavar="W",
+    sub.add_argument("--overshooting-weight", type=_weight, default=1.0, metavar="W",
                      help="weight of the --overshooting term against eq. 8 (default 1)")
     sub.add_argument("--lr-schedule", choices=LR_SCHEDULES, default="constant",
                      help="cosine: anneal the rate to 0 over --steps, so training ends "
                           "converged rather than wherever the last noisy step left it")
-    sub.add_argument("--clip-grad-norm", type=float, default=0.0, metavar="MAX",
+    sub.add_argument("--clip-grad-norm", type=_weight, default=0.0, metavar="MAX",
                      help="rescale each step's gradients to a global norm of at most MAX "
                           "(beyond the paper; 0, the default: off). metrics.jsonl logs the "
                           "norm before clipping as grad_norm")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
-    sub.add_argument("--snapshot-every", type=int, default=0, metavar="N",
-                     help="keep RUN/snapshots/step-N.pt every N steps, for learning curves")
+    sub.add_argument("--snapshot-every", type=_count, default=0, metavar="N",
+                     help="keep RUN/snapshots/step-00000N.pt (8 digits) every N steps, for "
+                          "learning curves (0, the default: none)")
     sub.add_argument("--device", type=_device_name, default="auto",
                      help="auto (a GPU when torch sees one, else the CPU), cpu, cuda or cuda:N")
     sub.set_defaults(run=cmd_train)

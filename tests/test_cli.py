@@ -77,6 +77,31 @@ def test_argument_types_are_checked_before_any_work(argv, capsys):
     assert "error:" in capsys.readouterr().err
 
 
+TRAIN = ["train", "testbed/MountainCar-v1", "--data", "d", "--out", "r"]
+
+
+@pytest.mark.parametrize(("argv", "message"), [
+    (TRAIN + ["--absorbing", "-2"], "argument --absorbing: expected an integer >= 0"),
+    (TRAIN + ["--overshooting", "-3"], "argument --overshooting: expected an integer >= 0"),
+    (TRAIN + ["--overshooting-weight", "nan"], "--overshooting-weight: expected a finite number"),
+    (TRAIN + ["--clip-grad-norm", "-1"], "--clip-grad-norm: expected a finite number >= 0"),
+    (TRAIN + ["--minutes", "-1"], "argument --minutes: expected a finite number > 0"),
+    (TRAIN + ["--minutes", "0"], "argument --minutes: expected a finite number > 0"),
+    (TRAIN + ["--snapshot-every", "-5"], "argument --snapshot-every: expected an integer >= 0"),
+    (["bench", "--memory-resets", "-5"], "argument --memory-resets: expected an integer >= 0"),
+    (["bench", "--dataset-episodes", "-1"], "--dataset-episodes: expected an integer >= 0"),
+    (["dataset", "render", "d", "--out", "x.gif", "--fps", "0"], "--fps: expected a finite"),
+])
+def test_numbers_out_of_range_name_the_flag_and_the_range(argv, message, capsys, tmp_path,
+                                                          monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_bench_json_rows_have_name_unit_median(capsys):
     assert main(["bench", "--steps", "50", "--repeats", "2", "--memory-resets", "20",
                  "--dataset-episodes", "2", "--json"]) == 0
@@ -118,10 +143,17 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 2
     assert "--resume" in capsys.readouterr().err
-    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
-                 str(tmp_path / "held"), "--preset", "debug", "--absorbing", "-2"]) == 2
-    assert "--absorbing is a number of steps >= 0" in capsys.readouterr().err
-    assert not (tmp_path / "held").exists()
+    recording = tmp_path / "kept.rrd"
+    recording.write_bytes(b"an earlier recording")
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
+                 "--preset", "debug", "--rrd", str(recording)]) == 2
+    assert "--resume" in capsys.readouterr().err
+    assert recording.read_bytes() == b"an earlier recording"
+    (tmp_path / "not-minari").mkdir()
+    (tmp_path / "not-minari" / "metadata.json").write_text("{}")
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(tmp_path / "not-minari"),
+                 "--out", str(tmp_path / "other"), "--preset", "debug"]) == 2
+    assert "not a Minari dataset" in capsys.readouterr().err
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
                  str(tmp_path / "held"), "--preset", "debug", "--absorbing", "5"]) == 0
     config = json.loads((tmp_path / "held" / "config.json").read_text())
@@ -130,12 +162,6 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
                  str(tmp_path / "cosine"), "--preset", "debug", "--minutes", "1",
                  "--lr-schedule", "cosine"]) == 2
     assert "--lr-schedule cosine anneals over --steps" in capsys.readouterr().err
-    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
-                 str(tmp_path / "cosine"), "--preset", "debug", "--overshooting", "-3"]) == 2
-    assert "--overshooting is a horizon >= 0" in capsys.readouterr().err
-    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
-                 str(tmp_path / "cosine"), "--preset", "debug", "--clip-grad-norm", "-1"]) == 2
-    assert "--clip-grad-norm is a gradient norm > 0, or 0" in capsys.readouterr().err
     assert not (tmp_path / "cosine").exists()
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
                  str(tmp_path / "clipped"), "--preset", "debug", "--clip-grad-norm", "5"]) == 0
