@@ -454,10 +454,8 @@ def cmd_run(args) -> None:
         raise CommandError(f"--out {out_dir} is a file; name a folder for the preference, "
                            "plots and run summary")
     reset_options = _env_kwargs(args.reset_option, "--reset-option") or None
+    _check_run_outputs(args)
     if args.video:
-        from viz.video import check_video_path
-
-        check_video_path(args.video)  # refuse a bad path before any work
         env_kwargs.update(render_mode="rgb_array", render_size=(240, 320))
     if args.max_steps:
         env_kwargs["max_episode_steps"] = args.max_steps
@@ -468,6 +466,13 @@ def cmd_run(args) -> None:
     except CheckpointError as error:
         raise CommandError(str(error)) from error
     state_size = model.state_dim
+    if args.strip and not model.is_image:
+        raise CommandError("--strip shows real | reconstructed | imagined frames, which needs a "
+                           "model of pixel observations; this one reads vectors")
+    weights_sha256 = _sha256(checkpoint if checkpoint.is_file() else checkpoint / "checkpoint.pt")
+    trained_on = _run_env_id(args.model)
+    if trained_on is not None and trained_on != env_id:
+        print(f"note: the model was trained on {trained_on}; acting in {env_id}")
     if args.first_belief == "bayes":
         if model.is_image:
             raise CommandError("--first-belief bayes decodes every candidate state along every "
@@ -477,7 +482,7 @@ def cmd_run(args) -> None:
     metric = None
     if args.preference:
         try:
-            preference = agents.load_preference(args.preference, state_size)
+            preference = agents.load_preference(args.preference, state_size, weights_sha256)
             metric = agents.load_risk_metric(args.preference, state_size)
         except ValueError as error:
             raise CommandError(str(error)) from error
@@ -501,6 +506,7 @@ def cmd_run(args) -> None:
         out_dir.mkdir(parents=True, exist_ok=True)
         path = out_dir / f"preference{suffix}.json"
         agents.save_preference(path, preference, metric, env_id=env_id,
+                               model_sha256=weights_sha256,
                                kind=args.preference_kind, demonstration_steps=len(actions))
         print(f"preference from a {len(actions)}-step demonstration: {path}")
     initial_states = None
@@ -589,7 +595,7 @@ def cmd_run(args) -> None:
 
             write_video(recorder.strips, args.strip, env.metadata["render_fps"])
             print(f"wrote {pathlib.Path(args.strip).resolve()} (real | reconstructed | imagined)")
-    summary = {"env_id": env_id, "episodes": args.episodes,
+    summary = {"env_id": env_id, "model_env_id": trained_on, "episodes": args.episodes,
                "success_rate": float(np.mean([r["success"] for r in results])),
                "mean_return": float(np.mean([r["return"] for r in results])),
                "mean_steps": float(np.mean([r["steps"] for r in results])),
@@ -606,6 +612,40 @@ def cmd_run(args) -> None:
     if args.video:
         print(f"wrote {pathlib.Path(args.video).resolve()} (episode 0)")
     return summary
+
+
+def _check_run_outputs(args) -> None:
+    """Refuse bad output paths of ``testbed run`` before the episodes, not after them."""
+    from viz.video import check_video_path
+
+    for flag, path in (("--video", args.video), ("--strip", args.strip)):
+        if path:
+            try:
+                check_video_path(path)
+            except ValueError as error:
+                raise CommandError(f"{flag}: {error}") from error
+    if args.summary:
+        summary = pathlib.Path(args.summary)
+        if summary.is_dir():
+            raise CommandError(f"--summary {summary} is a folder; name the JSON file to write")
+        if any(parent.exists() and not parent.is_dir() for parent in summary.parents):
+            raise CommandError(f"--summary {summary}: a parent of it is a file, not a folder")
+
+
+def _sha256(path: pathlib.Path) -> str:
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(path, "rb") as file:
+        for block in iter(lambda: file.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _run_env_id(run) -> str | None:
+    """The env id the run's dataset was recorded from (its config.json), if it says."""
+    settings = json.loads((pathlib.Path(run) / "config.json").read_text())
+    return settings.get("environment", {}).get("env_id")
 
 
 def _training_data(run, option: str) -> str:
@@ -639,7 +679,7 @@ def _recorder(args, model, labels):
                            plan_every=args.plan_every, keep_strips=bool(args.strip),
                            application=f"aif-testbed run {args.env_id.replace('/', '-')}")
     except ValueError as error:
-        raise CommandError(f"--strip: {error}") from error
+        raise CommandError(str(error)) from error
 
 
 def _budgets(text: str) -> list[int]:
@@ -728,8 +768,15 @@ def cmd_demo(args) -> None:
     demonstration, act by expected free energy, report the success rate, write a video.
     """
     out = pathlib.Path(args.out)
-    if out.exists() and any(out.iterdir()) and not args.overwrite:
+    if out.exists() and not out.is_dir():
+        raise CommandError(f"--out {out} is a file; name a folder for the demo")
+    present = {entry.name for entry in out.iterdir()} if out.exists() else set()
+    if present and not args.overwrite:
         raise CommandError(f"{out} is not empty; pass --overwrite or another --out")
+    if present - set(DEMO_OUTPUTS):  # --overwrite replaces a demo's files, nothing else
+        raise CommandError(f"refusing to overwrite {out}: it holds "
+                           f"{', '.join(sorted(present - set(DEMO_OUTPUTS)))}, which a demo "
+                           f"does not write (a demo folder holds {', '.join(DEMO_OUTPUTS)})")
     env_id = DEMO_VARIANTS[args.variant]
     data, run = out / "data", out / "model"
     if run.exists():
@@ -759,6 +806,9 @@ def cmd_demo(args) -> None:
           f"--steps 10000 --absorbing 50 --overshooting 30 && testbed run {env_id} --model "
           f"runs/mc --from-expert --episodes 100{planner} --explain")
 
+
+#: what ``testbed demo`` writes in its folder, and all that ``--overwrite`` may replace
+DEMO_OUTPUTS = ("data", "model", "agent.mp4", "agent.rrd", "run-summary.json")
 
 #: ``testbed demo --variant``: the paper's two mountain cars (figures 6 and 7).
 DEMO_VARIANTS = {"random-velocity": "testbed/MountainCarRandomVelocity-v1",
@@ -960,9 +1010,11 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--video", help="FILE.mp4 or FILE.gif of episode 0")
     sub.add_argument("--strip", help="FILE.gif or .mp4 of real | reconstructed | imagined "
                                      "(pixel models; all episodes)")
-    sub.add_argument("--rrd", type=_rrd_path, help="write a Rerun recording here (headless)")
-    sub.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
-    sub.add_argument("--connect", help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
+    rerun = sub.add_mutually_exclusive_group()
+    rerun.add_argument("--rrd", type=_rrd_path, help="write a Rerun recording here (headless)")
+    rerun.add_argument("--spawn", action="store_true", help="stream to a new Rerun viewer")
+    rerun.add_argument("--connect",
+                       help="stream to a running viewer (rerun+http://HOST:PORT/proxy)")
     sub.add_argument("--plan-every", type=_positive, default=10,
                      help="log the plan panels every this many decisions")
     sub.add_argument("--device", type=_device_name, default="auto",

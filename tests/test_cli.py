@@ -239,7 +239,32 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert "is a file" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--strip",
                  str(tmp_path / "s.gif")]) == 2
-    assert "need a pixel model" in capsys.readouterr().err
+    assert "needs a model of pixel observations" in capsys.readouterr().err
+    preference = (run / "preference.json").read_bytes()
+    for flag, path, message in (("--strip", "s.txt", "--strip: video file must end in"),
+                                ("--video", "v.txt", "--video: video file must end in"),
+                                ("--summary", str(tmp_path), "is a folder"),
+                                ("--summary", str(plain / "x.json"), "a parent of it is a file")):
+        assert main(["run", "testbed/MountainCar-v1", "--model", str(run), flag, path]) == 2
+        assert message in capsys.readouterr().err
+    assert (run / "preference.json").read_bytes() == preference  # refused before any work
+    with pytest.raises(SystemExit):
+        main(["run", "testbed/MountainCar-v1", "--model", str(run), "--rrd", "x.rrd", "--spawn"])
+    assert "not allowed with argument" in capsys.readouterr().err
+    foreign = json.loads(preference)
+    assert len(foreign["model_sha256"]) == 64
+    foreign["model_sha256"] = "0" * 64
+    (tmp_path / "foreign.json").write_text(json.dumps(foreign))
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
+                 str(tmp_path / "foreign.json")]) == 2
+    assert "was built for another model" in capsys.readouterr().err
+    assert main(["run", "testbed/MountainCarRandomVelocity-v1", "--model", str(run),
+                 "--preference", str(run / "preference.json"), "--episodes", "1", "--K", "2",
+                 "--D", "1", "--N", "4", "--max-steps", "2", "--summary",
+                 str(tmp_path / "transfer.json")]) == 0
+    assert "note: the model was trained on testbed/MountainCar-v1" in capsys.readouterr().out
+    assert json.loads((tmp_path / "transfer.json").read_text())["model_env_id"] == (
+        "testbed/MountainCar-v1")
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--rho", "0"]) == 2
     assert "rho must be" in capsys.readouterr().err
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--reset-option",
@@ -317,6 +342,16 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert (out / "agent.rrd").stat().st_size > 0 and (out / "model" / "preference.json").is_file()
     assert main(["demo", "--out", str(out)]) == 2  # an existing demo is not overwritten
     assert "--overwrite" in capsys.readouterr().err
+    from testbed.cli import DEMO_OUTPUTS
+
+    assert sorted(p.name for p in out.iterdir()) == sorted(DEMO_OUTPUTS)
+    mine = tmp_path / "mine"  # --overwrite replaces a demo, not a folder of other things
+    (mine / "model").mkdir(parents=True)
+    (mine / "notes.txt").write_text("mine")
+    assert main(["demo", "--out", str(mine), "--overwrite"]) == 2
+    assert "refusing to overwrite" in capsys.readouterr().err and (mine / "model").is_dir()
+    assert main(["demo", "--out", str(mine / "notes.txt")]) == 2
+    assert "is a file" in capsys.readouterr().err
 
 
 def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):

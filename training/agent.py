@@ -156,12 +156,19 @@ def save_preference(path, preference: Gaussian, metric: RiskMetric | None = None
     atomic.write_text(path, text)
 
 
-def load_preference(path, state_size: int) -> Gaussian:
+def load_preference(path, state_size: int, model_sha256: str | None = None) -> Gaussian:
+    """The preference in ``path``; with ``model_sha256``, refused if the file names another
+    model (a preference is a point in one model's latent, meaningless in another's)."""
     try:
         data = json.loads(pathlib.Path(path).read_text())
         mean, std = torch.tensor(data["mean"]), torch.tensor(data["std"])
     except (OSError, ValueError, KeyError, TypeError) as error:
         raise ValueError(f"{path} is not a preference file: {error}") from error
+    built_for = data.get("model_sha256")
+    if model_sha256 is not None and built_for is not None and built_for != model_sha256:
+        raise ValueError(f"{path} was built for another model (checkpoint sha256 "
+                         f"{built_for[:12]}..., this one {model_sha256[:12]}...); build one for "
+                         "this model with --from-expert")
     if mean.shape != (state_size,) or std.shape != (state_size,) or bool((std <= 0).any()):
         raise ValueError(f"{path} holds a preference of {tuple(mean.shape)} states; the model "
                          f"has {state_size} (and every std must be > 0)")
