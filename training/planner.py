@@ -46,12 +46,10 @@ class PlannerConfig:
     state_variance_floor: float = 1e-6
 
     def validate(self) -> None:
-        for name in ("horizon", "depth", "samples"):
+        for name, letter in (("horizon", "K"), ("depth", "D"), ("samples", "N")):  # the paper's
             value = getattr(self, name)
             if not isinstance(value, int) or value < 1:
-                raise ValueError(
-                    f"{name} ({name[0].upper()}) must be an integer >= 1, got {value!r}"
-                )
+                raise ValueError(f"{name} ({letter}) must be an integer >= 1, got {value!r}")
         if not (self.rho > 0 and math.isfinite(self.rho)):
             raise ValueError(f"rho must be a finite number > 0, got {self.rho!r}")
         if not (self.gamma >= 0 and math.isfinite(self.gamma)):

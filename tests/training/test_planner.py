@@ -153,9 +153,9 @@ def test_children_are_weighted_by_softmax_of_minus_gamma_g():
 @pytest.mark.parametrize(
     ("change", "message"),
     [
-        ({"horizon": 0}, "horizon"),
-        ({"depth": 0}, "depth"),
-        ({"samples": 0}, "samples"),
+        ({"horizon": 0}, r"horizon \(K\)"),  # named as the paper and testbed run's flags
+        ({"depth": 0}, r"depth \(D\)"),
+        ({"samples": 0}, r"samples \(N\)"),
         ({"rho": 0.0}, "rho"),
         ({"rho": -1.0}, "rho"),
         ({"selection": "max"}, "selection"),
