@@ -231,11 +231,20 @@ def _env_kwargs(pairs: list[str] | None, flag: str = "--env-kwarg") -> dict:
     return kwargs
 
 
+def _local_workers(args) -> int:
+    """``--workers``, refused beside ``--ray`` (where the cluster, not a count, decides)."""
+    if args.ray is not None and args.workers is not None:
+        raise CommandError("--workers counts local processes and --ray runs the jobs on a Ray "
+                           "cluster instead; give one of them")
+    return args.workers or 1
+
+
 def cmd_generate(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import datasets
 
     _check_env_id(args.env_id)
+    workers = _local_workers(args)
     kwargs = _env_kwargs(args.env_kwarg)
     if args.obs_mode:
         kwargs["obs_mode"] = args.obs_mode
@@ -252,7 +261,7 @@ def cmd_generate(args) -> None:
                         published=published)
 
     try:
-        summary = datasets.generate(args.out, request, workers=args.workers, resume=args.resume,
+        summary = datasets.generate(args.out, request, workers=workers, resume=args.resume,
                                     overwrite=args.overwrite, ray_address=args.ray,
                                     progress=progress)
     except datasets.DatasetError as error:
@@ -697,8 +706,16 @@ def cmd_experiment(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import experiment
 
+    out = pathlib.Path(args.out)
+    seeds = args.seeds or experiment.stored_seeds(out) or 10
     if args.report:
-        out = pathlib.Path(args.out)
+        chosen = [flag for flag, value in (("--agents", args.agents), ("--budgets", args.budgets),
+                                           ("--only-seeds", args.only_seeds),
+                                           ("--workers", args.workers), ("--ray", args.ray))
+                  if value is not None]
+        if chosen:
+            raise CommandError(f"--report runs nothing and reports every stored cell; "
+                               f"{', '.join(chosen)} choose what to run: drop them")
         if not (out / "cells").is_dir():
             raise CommandError(f"{out} holds no experiment (no cells folder); run it first "
                                f"without --report")
@@ -708,7 +725,7 @@ def cmd_experiment(args) -> None:
             raise CommandError(str(error)) from error
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
-        print(experiment.grid_progress(args.task, args.preset, args.seeds, results))
+        print(experiment.grid_progress(args.task, args.preset, seeds, results))
         again = experiment.awaiting_evaluation(out)
         if again:
             print(f"{experiment.cells(len(again))} left out: evaluated before the agent was "
@@ -719,10 +736,11 @@ def cmd_experiment(args) -> None:
             print(f"{experiment.cells(len(failed))} failed and not retried yet "
                   f"({', '.join(failed)}); tracebacks in {out / 'failures'}")
         return
+    workers = _local_workers(args)
     if args.ray is None:  # Ray's nodes may have GPUs that this machine lacks
         _device(args.device)
     try:
-        experiment.run(args.task, args.preset, args.seeds, args.out, workers=args.workers,
+        experiment.run(args.task, args.preset, seeds, args.out, workers=workers,
                        ray_address=args.ray,
                        agents=args.agents.split(",") if args.agents else None,
                        budgets=args.budgets, only_seeds=args.only_seeds,
@@ -730,7 +748,6 @@ def cmd_experiment(args) -> None:
                        phases=not args.quiet, device=args.device)
     except (ValueError, experiment.CellsFailed) as error:
         raise CommandError(str(error)) from error
-    out = pathlib.Path(args.out)
     print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")
     rows = experiment.summarise(json.loads((out / "results.json").read_text())["cells"])
     width = max((len(row["agent"]) for row in rows), default=0)
@@ -874,7 +891,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--noise", type=float, default=0.0,
                      help="probability of replacing the policy's action by a random one")
     sub.add_argument("--seed", type=int, default=0)
-    sub.add_argument("--workers", type=_positive, default=1, help="local worker processes")
+    sub.add_argument("--workers", type=_positive,
+                     help="local worker processes (default 1; not with --ray)")
     sub.add_argument("--ray", nargs="?", const="local", metavar="ADDRESS",
                      help="run the episodes on Ray: a cluster address, or a new local instance "
                           "when no address is given (episodes return to this process, which "
@@ -1030,8 +1048,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("name", choices=("sample-efficiency",))
     sub.add_argument("--task", choices=("mountain-car", "racing"), required=True)
     sub.add_argument("--preset", choices=("smoke", "paper"), default="smoke")
-    sub.add_argument("--seeds", type=_positive, default=10)
-    sub.add_argument("--workers", type=_positive, default=1, help="local processes")
+    sub.add_argument("--seeds", type=_positive,
+                     help="seeds of the grid (default: the folder's own, else 10)")
+    sub.add_argument("--workers", type=_positive,
+                     help="local processes (default 1; not with --ray)")
     sub.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                      help="run the cells on Ray: a cluster address, or a new local instance "
                           "when no address is given (results return to this process, which "

@@ -843,6 +843,15 @@ def cells_for(task: str, protocol: Protocol, seeds: int) -> list[Cell]:
             for budget in protocol.budgets for seed in range(seeds)]
 
 
+def stored_seeds(out) -> int | None:
+    """The seed count of the experiment in ``out`` (its experiment.json), or None."""
+    manifest_path = pathlib.Path(out) / "experiment.json"
+    if not manifest_path.is_file():
+        return None
+    seeds = json.loads(manifest_path.read_text()).get("seeds")
+    return seeds if isinstance(seeds, int) and seeds > 0 else None
+
+
 def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
     """Refuse a folder that holds another task's or preset's experiment, or one on another
     env version (its cells would not be comparable). A folder with no manifest passes."""
@@ -889,9 +898,11 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
         resolve_device(device)
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
-    manifest = {"task": task, "env_id": TASKS[task], "preset": preset, "seeds": seeds,
-                "protocol": dataclasses.asdict(protocol)}
     check_folder(out, task, preset)
+    # a run of fewer seeds is part of the grid: the folder keeps the largest it has held
+    manifest = {"task": task, "env_id": TASKS[task], "preset": preset,
+                "seeds": max(seeds, stored_seeds(out) or 0),
+                "protocol": dataclasses.asdict(protocol)}
     manifest_path = out / "experiment.json"
     atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)

@@ -50,6 +50,8 @@ def test_render_writes_a_video_of_the_episode(tmp_path, capsys, suffix):
 @pytest.mark.parametrize(("argv", "message"), [
     (["render", "testbed/Nope-v0", "--out", "x.gif"], "unknown environment id"),
     (["render", "testbed/MountainCar-v1", "--out", "x.avi"], "must end in .gif or .mp4"),
+    (["generate", "testbed/MountainCar-v1", "--episodes", "2", "--out", "d", "--ray",
+      "--workers", "2"], "give one of them"),
 ])
 def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -556,6 +556,19 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert (reader_gone.returncode, errors) == (141, "")
     assert main([*base[:-3], "paper", "--out", str(out), "--report"]) == 2
     assert "use --task mountain-car --preset smoke" in capsys.readouterr().err
+    assert main([*base, "--seeds", "3", "--agents", "dqn-state", "--budgets", "2",
+                 "--only-seeds", "2"]) == 0  # one more cell, of a 3-seed grid
+    assert main([*base, "--seeds", "1", "--agents", "dqn-state", "--budgets", "2"]) == 0
+    assert json.loads((out / "experiment.json").read_text())["seeds"] == 3  # kept, not cut
+    capsys.readouterr()
+    assert main([*base, "--report"]) == 0  # the folder's own seed count, not a default of 10
+    assert "2 of 36 cells (6 arms x 2 budgets x 3 seeds)" in capsys.readouterr().out
+    for extra in (["--agents", "dqn-state"], ["--budgets", "2"], ["--only-seeds", "0"],
+                  ["--workers", "2"], ["--ray"]):
+        assert main([*base, "--report", *extra]) == 2
+        assert f"{extra[0]} choose what to run: drop them" in capsys.readouterr().err
+    assert main([*base, "--ray", "--workers", "2"]) == 2
+    assert "give one of them" in capsys.readouterr().err
 
 
 def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypatch, capsys):
