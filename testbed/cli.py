@@ -350,7 +350,7 @@ def cmd_train(args) -> None:
         raise CommandError(f"{args.out} already holds a run; pass --resume to continue it or "
                            "choose another --out")  # before --rrd truncates a recording
     try:
-        model_config, train_config = trainer.preset(args.preset, space)
+        model_config, train_config = trainer.preset(args.preset, space, env_id)
     except TypeError as error:
         raise CommandError(f"{args.data}: {error}") from error
     if args.steps:

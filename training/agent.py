@@ -36,7 +36,10 @@ def policies_for(action_space: gym.Space) -> tuple[torch.Tensor, list]:
     if isinstance(action_space, gym.spaces.Box) and action_space.shape == (1,):
         actions = [action_space.low.astype(np.float32), action_space.high.astype(np.float32)]
         return torch.tensor(np.stack(actions)), actions
-    raise ValueError(f"no base policies for {action_space}: pass them explicitly")
+    raise ValueError(f"no base policies for {action_space}: the agent acts on a Discrete space "
+                     "(one policy per action) or a Box of one number (its two ends); use the "
+                     "task's discrete id, e.g. testbed/RacingDiscrete-v0 or "
+                     "testbed/WarehouseDiscrete-v0")
 
 
 @torch.no_grad()

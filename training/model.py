@@ -32,7 +32,7 @@ from training.data import action_vector_size
 
 @dataclasses.dataclass
 class ModelConfig:
-    """Sizes of the three networks; presets live in :mod:`training.presets`."""
+    """Sizes of the three networks; the presets are :func:`training.trainer.preset`."""
 
     state_size: int = 4
     hidden_size: int = 20  # MLP width (transition; posterior and likelihood for vectors)

@@ -82,11 +82,15 @@ class TrainConfig:
 
 
 # ----- presets ------------------------------------------------------------------------------------
-def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainConfig]:
+def preset(name: str, observation_space: gym.Space,
+           env_id: str | None = None) -> tuple[ModelConfig, TrainConfig]:
     """``paper`` (ARCHITECTURE.md's table), ``cpu`` (for 2 CPU cores), ``debug`` (for tests).
 
-    For pixels ``paper`` is GPU-scale: one racing step (32 x 15 frames, forward and backward)
-    takes 6 to 9 s on two CPU cores; ``cpu`` narrows the convolutions and halves the batch.
+    ``paper`` on pixels is car racing's model, or with a warehouse ``env_id`` the warehouse
+    robot's: 128 states, an LSTM cell of 400 read out linearly, batch 128 x 10 (the paper
+    gives Adam but no rate: 1e-4, as its other tasks). It is GPU-scale: one racing step
+    (32 x 15 frames, forward and backward) takes 6 to 9 s on two CPU cores; ``cpu`` narrows
+    the convolutions, halves the batch and raises the rate to 3e-4.
     For vectors ``cpu`` is the paper's model with Adam at 3e-3 instead of 1e-4: in 10 minutes
     (about 6,500 steps) 1e-4 leaves the unobserved velocity half learned (MLP probe R^2
     0.45 to 0.75), 3e-3 learns it (0.95).
@@ -94,6 +98,12 @@ def preset(name: str, observation_space: gym.Space) -> tuple[ModelConfig, TrainC
     check_observation_space(observation_space)
     image = len(observation_space.shape) == 3
     if name == "paper":
+        if image and env_id is not None and "Warehouse" in env_id:
+            return (
+                ModelConfig(state_size=128, hidden_size=400, hidden_layers=0,
+                            recurrent_size=400),
+                TrainConfig(batch_size=128, sequence_length=10),
+            )
         if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15
             return (
                 ModelConfig(state_size=16, hidden_size=128, hidden_layers=1),

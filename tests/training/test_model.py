@@ -309,3 +309,18 @@ def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vec
                                   preset("debug", images.observation_space)[0])
     frames = next(images.iterate_episodes())
     assert imagined_episode(image_model, frames.observations, frames.actions)["final_mse"] >= 0
+
+
+@pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length"), [
+    ("testbed/WarehouseDiscrete-v0", 128, 400, 128, 10),  # ARCHITECTURE.md's table
+    ("testbed/RacingDiscrete-v0", 16, 0, 32, 15),
+    (None, 16, 0, 32, 15),  # pixels of no named task: car racing's model
+])
+def test_the_paper_preset_of_pixels_follows_the_task(env_id, state_size, recurrent, batch,
+                                                     length):
+    space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    model_config, train_config = preset("paper", space, env_id)
+    assert (model_config.state_size, model_config.recurrent_size) == (state_size, recurrent)
+    assert (train_config.batch_size, train_config.sequence_length) == (batch, length)
+    model = StateSpaceModel(space, gym.spaces.Discrete(3), model_config)
+    assert model.state_dim == state_size + 2 * recurrent
