@@ -492,7 +492,7 @@ def cmd_run(args) -> None:
     if args.preference:
         try:
             preference = agents.load_preference(args.preference, state_size, weights_sha256)
-            metric = agents.load_risk_metric(args.preference, state_size)
+            metric = agents.load_risk_metric(args.preference, model.risk_size)
         except ValueError as error:
             raise CommandError(str(error)) from error
         if args.risk_metric == "whitened" and metric is None:

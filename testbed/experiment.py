@@ -335,7 +335,7 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     observations, actions, _ = tasks.record_demonstration(env, seed=cell.seed + 10_000)
     if reused:  # the preference and whitening the model's own cell built
         preference = agents.load_preference(folder / PREFERENCE, model.state_dim)
-        metric = agents.load_risk_metric(folder / PREFERENCE, model.state_dim)
+        metric = agents.load_risk_metric(folder / PREFERENCE, model.risk_size)
     else:
         preference, metric = _build_preference(cell, arm, model, observations, actions,
                                                work / "data", folder / PREFERENCE)

@@ -83,8 +83,9 @@ def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
         means = posterior_states(model, episode.observations, episode.actions)
         actions = torch.as_tensor(action_vectors(np.asarray(episode.actions), model.action_space))
         states.append(means)
-        noise.append(model.transition(means[:-1], actions).std.square())
-    return RiskMetric.whitening(torch.cat(states), floor=float(torch.cat(noise).mean()))
+        noise.append(model.transition(means[:-1], actions).std[:, : model.risk_size].square())
+    return RiskMetric.whitening(torch.cat(states)[:, : model.risk_size],
+                                floor=float(torch.cat(noise).mean()))
 
 
 @torch.no_grad()

@@ -206,6 +206,10 @@ class StateSpaceModel(nn.Module):
             raise ValueError(f"recurrent_size must be >= 0, got {recurrent}")
         #: length of the state vector: the stochastic part, then an LSTM's (h, c) if any
         self.state_dim = size + 2 * recurrent
+        #: the leading coordinates the planner's risk and preference are about: the paper's
+        #: stochastic state (an LSTM's memory spreads only by the noise floor; in a KL its
+        #: 2H dimensions would outweigh the state's)
+        self.risk_size = size
         if recurrent:
             self.transition_cell = nn.LSTMCell(size + self.action_size, recurrent)
             self.transition_net = mlp(recurrent, config.hidden_size, config.hidden_layers)

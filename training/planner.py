@@ -195,9 +195,11 @@ class Planner:
                 f"the preference must have {state_size} state dimensions, got mean "
                 f"{tuple(preference.mean.shape)} and std {tuple(preference.std.shape)}"
             )
-        if metric is not None and (metric.mean.shape != (state_size,)
-                                   or metric.matrix.shape != (state_size, state_size)):
-            raise ValueError(f"the risk metric must be for {state_size} state dimensions, got "
+        #: the leading state coordinates the risk is measured on (all, but for an LSTM model)
+        self.risk_size = risk_size = getattr(model, "risk_size", state_size)
+        if metric is not None and (metric.mean.shape != (risk_size,)
+                                   or metric.matrix.shape != (risk_size, risk_size)):
+            raise ValueError(f"the risk metric must be for {risk_size} state dimensions, got "
                              f"a mean of {tuple(metric.mean.shape)} and a matrix of "
                              f"{tuple(metric.matrix.shape)}")
         self.model = model
@@ -209,11 +211,13 @@ class Planner:
         self.metric = metric = None if metric is None else RiskMetric(metric.mean.to(device),
                                                                       metric.matrix.to(device))
         #: the preference where the risk is measured (the metric's coordinates, if any)
-        self.risk_preference = preference if metric is None else Gaussian(
-            metric(preference.mean[None])[0], preference.std)
+        wanted = Gaussian(preference.mean[:risk_size], preference.std[:risk_size])
+        self.risk_preference = wanted if metric is None else Gaussian(
+            metric(wanted.mean[None])[0], wanted.std)
 
     def risk_states(self, states: torch.Tensor) -> torch.Tensor:
         """States in the coordinates the risk is measured in."""
+        states = states[..., : self.risk_size]
         return states if self.metric is None else self.metric(states)
 
     @torch.no_grad()

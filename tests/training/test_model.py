@@ -281,6 +281,30 @@ def test_lstm_transition_keeps_a_deterministic_memory_in_the_state():
     assert imagined["states"].shape == (2, 4, model.state_dim)
 
 
+def test_the_risk_of_an_lstm_model_is_measured_on_its_stochastic_state_only():
+    """The memory's 2H coordinates spread only by the noise floor: in the KL they would
+    outweigh the paper's state, so the preference's memory part must not move G."""
+    from training.agent import discrete_policies
+    from training.planner import Planner, PlannerConfig
+
+    torch.manual_seed(0)
+    config = ModelConfig(state_size=3, hidden_size=16, hidden_layers=1, recurrent_size=5)
+    model = StateSpaceModel(gym.spaces.Box(-1, 1, (2,), np.float32), gym.spaces.Discrete(2),
+                            config)
+    assert model.risk_size == 3
+    belief = torch.randn(16, model.state_dim)
+    plans = []
+    for memory in (0.0, 5.0):
+        preference = Gaussian(torch.cat([torch.ones(3), torch.full((10,), memory)]),
+                              torch.ones(13))
+        planner = Planner(model, discrete_policies(2), preference,
+                          PlannerConfig(horizon=3, depth=1, samples=16),
+                          generator=torch.Generator().manual_seed(1))
+        plans.append(planner.plan(belief))
+    torch.testing.assert_close(plans[0].G, plans[1].G)
+    assert plans[0].levels[0]["risk"].max() < 50  # 3 coordinates, not 13 at the noise floor
+
+
 def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vector_dataset,
                                                                               image_dataset,
                                                                               tmp_path):
