@@ -31,15 +31,21 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
     os.chmod(temporary, 0o666 & ~_UMASK)  # mkstemp's 0600 would hide results from others
     try:
         yield temporary
-        _sync_file(temporary)  # the bytes reach the disk before the rename can
-        os.replace(temporary, path)
-        _sync_directory(path.parent)
+        publish(temporary, path)
     finally:
         if os.path.exists(temporary):
             os.unlink(temporary)
 
 
-def _sync_file(name: str) -> None:
+def publish(temporary, path) -> None:
+    """Rename the finished file ``temporary`` over ``path``: its bytes are synced first, so
+    the rename cannot reach the disk before them, and the folder after."""
+    _sync_file(temporary)
+    os.replace(temporary, path)
+    _sync_directory(pathlib.Path(path).parent)
+
+
+def _sync_file(name) -> None:
     descriptor = os.open(name, os.O_RDONLY)
     try:
         os.fsync(descriptor)

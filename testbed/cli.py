@@ -767,6 +767,10 @@ def cmd_viz(args) -> None:
     path = pathlib.Path(args.path)
     if not path.is_file():
         raise CommandError(f"{path} is not a file; pass an .rrd written with --rrd")
+    with open(path, "rb") as file:
+        if file.read(3) != b"RRF":  # the magic of Rerun recording files (RRF2 in 0.2x)
+            raise CommandError(f"{path} is not a Rerun recording; pass an .rrd written with "
+                               "--rrd (a crashed command leaves NAME.partial.rrd)")
     viewer = shutil.which("rerun") or str(pathlib.Path(sys.executable).parent / "rerun")
     command = [viewer, str(path)] + (["--web-viewer", "--bind", "127.0.0.1"] if args.web else [])
     raise SystemExit(subprocess.call(command))

@@ -517,3 +517,10 @@ def test_a_device_is_checked_before_any_work(command, tmp_path, capsys):
     assert main([*command, "--device", "cuda"]) == 2  # refused before the missing model or data
     assert "--device cuda: torch" in capsys.readouterr().err
     assert not (tmp_path / "OUT").exists()
+
+
+def test_viz_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
+    notes = tmp_path / "notes.rrd"
+    notes.write_text("not a recording")
+    assert main(["viz", str(notes)]) == 2
+    assert "is not a Rerun recording" in capsys.readouterr().err

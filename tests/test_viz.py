@@ -48,6 +48,18 @@ def test_a_recording_path_must_end_in_rrd(tmp_path, capsys):
     assert not (tmp_path / "data").exists()
 
 
+def test_a_recording_replaces_an_earlier_one_only_when_it_is_finished(tmp_path):
+    earlier = tmp_path / "s.rrd"
+    earlier.write_bytes(b"an earlier recording")
+    recorder = RunRecorder(types.SimpleNamespace(is_image=False), ["a"], path=earlier)
+    recorder.begin_episode(0)
+    assert earlier.read_bytes() == b"an earlier recording"  # still there while it records
+    assert (tmp_path / "s.partial.rrd").is_file()
+    recorder.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.rrd"]
+    assert earlier.read_bytes()[:4] == b"RRF2"  # Rerun's own file now
+
+
 def _record_scene(tmp_path, env_id: str, seeds, obs_mode: str = "state") -> Counter:
     env = gym.make(env_id, obs_mode=obs_mode)
     recorder = RunRecorder(types.SimpleNamespace(is_image=False), ["a"], path=tmp_path / "s.rrd")

@@ -82,10 +82,9 @@ class RunRecorder:
         self.stream = None
         if path or spawn or connect:
             self.stream = rr.RecordingStream(application, make_default=False)
+        self._file = None
         if path:
-            path = pathlib.Path(path)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self.stream.save(str(path), default_blueprint=blueprint(self.images))
+            self._file = _save_beside(self.stream, path, default_blueprint=blueprint(self.images))
         elif spawn:
             self.stream.spawn(default_blueprint=blueprint(self.images))
         elif connect:
@@ -247,8 +246,7 @@ class RunRecorder:
 
     def close(self) -> None:
         if self.stream is not None:
-            self.stream.flush()
-            self.stream.disconnect()
+            _finish(self.stream, self._file)
 
 
 def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:
@@ -330,10 +328,8 @@ class TrainRecorder:
                  application: str = "aif-testbed train"):
         if reconstruct_every < 1:
             raise ValueError(f"reconstruct_every must be >= 1, got {reconstruct_every}")
-        path = pathlib.Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         self.stream = rr.RecordingStream(application, make_default=False)
-        self.stream.save(str(path))
+        self._file = _save_beside(self.stream, path)
         self.sequence, self.every, self.calls = sequence, reconstruct_every, 0
 
     @torch.no_grad()
@@ -366,8 +362,28 @@ class TrainRecorder:
         model.train(was_training)
 
     def close(self) -> None:
-        self.stream.flush()
-        self.stream.disconnect()
+        _finish(self.stream, self._file)
+
+
+def _save_beside(stream: rr.RecordingStream, path, **save) -> tuple[pathlib.Path, pathlib.Path]:
+    """Stream the recording to ``NAME.partial.rrd`` beside ``path``; :func:`_finish` renames
+    it over ``path``. An earlier recording there is kept until then, and a crashed command
+    leaves its partial recording to open. Returns (partial, path)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f"{path.stem}.partial{path.suffix}")
+    stream.save(str(partial), **save)
+    return partial, path
+
+
+def _finish(stream: rr.RecordingStream, file: tuple[pathlib.Path, pathlib.Path] | None) -> None:
+    """End the stream; a recording saved by :func:`_save_beside` takes its real name."""
+    from testbed import atomic
+
+    stream.flush()
+    stream.disconnect()
+    if file is not None:
+        atomic.publish(*file)
 
 
 def _log_dataset_observation(stream: rr.RecordingStream, path: str, value) -> None:
@@ -401,16 +417,15 @@ def record_dataset(directory, path, *, max_episodes: int | None = None,
     from testbed.datasets import open_dataset
 
     dataset = open_dataset(directory)
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     stream = rr.RecordingStream(application, make_default=False)
     space = dataset.observation_space
     images = isinstance(space, gym.spaces.Box) and len(space.shape) == 3
-    stream.save(str(path), default_blueprint=rrb.Blueprint(rrb.Horizontal(
+    file = _save_beside(stream, path, default_blueprint=rrb.Blueprint(rrb.Horizontal(
         (rrb.Spatial2DView if images else rrb.TimeSeriesView)(origin="real", name="observation"),
         rrb.TimeSeriesView(origin="action", name="action"),
         rrb.TimeSeriesView(origin="info", name="ground truth")), collapse_panels=True))
     step = episodes = 0
+    finished = False
     try:
         for episode in dataset.iterate_episodes():
             if max_episodes is not None and episodes >= max_episodes:
@@ -432,9 +447,9 @@ def record_dataset(directory, path, *, max_episodes: int | None = None,
                     stream.log("reward", rr.Scalars(float(episode.rewards[t])))
                 step += 1
             episodes += 1
+        finished = True
     finally:
-        stream.flush()
-        stream.disconnect()
+        _finish(stream, file if finished else None)
     return {"episodes": episodes, "frames": step}
 
 
