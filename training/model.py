@@ -41,6 +41,9 @@ class ModelConfig:
     image_size: int = 64
     encoder_channels: tuple[int, ...] = (8, 16, 32, 64, 128)
     decoder_channels: tuple[int, ...] = (128, 64, 32, 16, 8)
+    # channels of the decoder's 8x8 base (its first linear layer's output); 0: the first
+    # convolution's. Table A1: 16 for car racing, 128 for the warehouse robot
+    decoder_base_channels: int = 0
     encoder_hidden: int = 128  # table A1's linear layer after the concat
     learn_pixel_std: bool = False
     # > 0: the transition is an LSTM cell of this many units (the paper's warehouse model).
@@ -149,7 +152,8 @@ class ConvEncoder(nn.Module):
 class ConvDecoder(nn.Module):
     """Table A1's likelihood: linear to an 8x8 base, 3x3 convolutions with upsampling."""
 
-    def __init__(self, state_size: int, channels: tuple[int, ...], image_size: int):
+    def __init__(self, state_size: int, channels: tuple[int, ...], image_size: int,
+                 base_channels: int = 0):
         super().__init__()
         doublings = math.log2(image_size / 8)
         if doublings != int(doublings) or doublings < 0:
@@ -157,10 +161,10 @@ class ConvDecoder(nn.Module):
         self.doublings = int(doublings)
         if self.doublings > len(channels):
             raise ValueError(f"{len(channels)} decoder convolutions cannot reach {image_size}px")
-        self.base_channels = channels[0]
-        self.linear = nn.Linear(state_size, channels[0] * 8 * 8)
+        self.base_channels = base_channels or channels[0]
+        self.linear = nn.Linear(state_size, self.base_channels * 8 * 8)
         self.convs = nn.ModuleList()
-        previous = channels[0]
+        previous = self.base_channels
         for width in channels:
             self.convs.append(nn.Conv2d(previous, width, 3, padding=1))
             previous = width
@@ -226,7 +230,8 @@ class StateSpaceModel(nn.Module):
             )
             self.posterior_head = GaussianHead(config.encoder_hidden, config.state_size,
                                                config.min_std)
-            self.decoder = ConvDecoder(size, config.decoder_channels, config.image_size)
+            self.decoder = ConvDecoder(size, config.decoder_channels, config.image_size,
+                                       config.decoder_base_channels)
             self.pixel_log_std = nn.Parameter(
                 torch.zeros(3, 1, 1), requires_grad=config.learn_pixel_std
             )

@@ -106,7 +106,8 @@ def preset(name: str, observation_space: gym.Space,
             )
         if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15
             return (
-                ModelConfig(state_size=16, hidden_size=128, hidden_layers=1),
+                ModelConfig(state_size=16, hidden_size=128, hidden_layers=1,
+                            decoder_base_channels=16),
                 TrainConfig(batch_size=32, sequence_length=15),
             )
         return ModelConfig(state_size=4, hidden_size=20, hidden_layers=2), TrainConfig()

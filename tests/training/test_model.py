@@ -335,16 +335,19 @@ def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vec
     assert imagined_episode(image_model, frames.observations, frames.actions)["final_mse"] >= 0
 
 
-@pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length"), [
-    ("testbed/WarehouseDiscrete-v0", 128, 400, 128, 10),  # ARCHITECTURE.md's table
-    ("testbed/RacingDiscrete-v0", 16, 0, 32, 15),
-    (None, 16, 0, 32, 15),  # pixels of no named task: car racing's model
+@pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length", "base"), [
+    ("testbed/WarehouseDiscrete-v0", 128, 400, 128, 10, 128),  # ARCHITECTURE.md, table A1
+    ("testbed/RacingDiscrete-v0", 16, 0, 32, 15, 16),
+    (None, 16, 0, 32, 15, 16),  # pixels of no named task: car racing's model
 ])
 def test_the_paper_preset_of_pixels_follows_the_task(env_id, state_size, recurrent, batch,
-                                                     length):
+                                                     length, base):
     space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     model_config, train_config = preset("paper", space, env_id)
     assert (model_config.state_size, model_config.recurrent_size) == (state_size, recurrent)
     assert (train_config.batch_size, train_config.sequence_length) == (batch, length)
     model = StateSpaceModel(space, gym.spaces.Discrete(3), model_config)
     assert model.state_dim == state_size + 2 * recurrent
+    assert model.decoder.linear.out_features == base * 8 * 8  # table A1's likelihood linear
+    images = model.decode(torch.zeros(2, model.state_dim)).mean
+    assert images.shape[-3:] in ((3, 64, 64), (64, 64, 3))
