@@ -84,7 +84,13 @@ def mlp_probe(train_x, train_y, test_x, test_y, steps: int = 2000, seed: int = 0
 def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, seed: int = 0,
              max_episodes: int | None = None, horizons: tuple[int, ...] = HORIZONS) -> dict:
     """Every measure above; an open-loop horizon that no held-out episode is long enough for
-    (FILTER_STEPS + horizon steps) is None."""
+    (FILTER_STEPS + horizon steps) is None. Draws from ``seed``; the global RNG is kept."""
+    with torch.random.fork_rng(devices=[]):  # the model is loaded on the CPU
+        torch.manual_seed(seed)
+        return _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons)
+
+
+def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons) -> dict:
     import minari
 
     horizons = tuple(sorted(set(horizons)))
@@ -98,7 +104,6 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
     split = max(1, int(round(total * (1 - held_out))))
     if split >= total:
         raise ValueError(f"need at least 2 episodes to hold some out, the dataset has {total}")
-    torch.manual_seed(seed)
     features = {"train": [], "test": []}
     truths = {"train": [], "test": []}
     reconstruction, open_loop = [], {h: [] for h in horizons}

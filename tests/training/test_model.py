@@ -351,3 +351,18 @@ def test_the_paper_preset_of_pixels_follows_the_task(env_id, state_size, recurre
     assert model.decoder.linear.out_features == base * 8 * 8  # table A1's likelihood linear
     images = model.decode(torch.zeros(2, model.state_dim)).mean
     assert images.shape[-3:] in ((3, 64, 64), (64, 64, 3))
+
+
+def test_evaluating_a_model_is_seeded_and_keeps_the_callers_random_state(vector_dataset,
+                                                                         tmp_path):
+    from training.evaluation import evaluate
+
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 10
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    first = evaluate(tmp_path / "run", vector_dataset, horizons=(1, 3))
+    assert torch.equal(torch.get_rng_state(), before)
+    torch.rand(7)  # whatever the caller drew does not change the result
+    assert evaluate(tmp_path / "run", vector_dataset, horizons=(1, 3)) == first
