@@ -1111,7 +1111,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         args.run(args)
     except CommandError as error:
-        print(f"testbed {args.command}: error: {error}", file=sys.stderr)
+        command = " ".join(filter(None, (args.command, getattr(args, "dataset_command", None))))
+        print(f"testbed {command}: error: {error}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # the reader went away (``testbed ... | head``): stop quietly
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())  # no flush error at exit

@@ -266,7 +266,8 @@ def test_corrupted_and_truncated_datasets_are_reported(reference, tmp_path, caps
     shutil.copytree(reference, broken)
     (broken / "metadata.json").write_text("{not json")
     assert main(["dataset", "info", str(broken)]) == 2
-    assert "corrupted" in capsys.readouterr().err
+    error = capsys.readouterr().err
+    assert "corrupted" in error and error.startswith("testbed dataset info: error:")
     truncated = tmp_path / "truncated"
     shutil.copytree(reference, truncated)
     shutil.rmtree(truncated / "episodes" / "000004")
