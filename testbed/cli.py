@@ -381,15 +381,17 @@ def cmd_train(args) -> None:
 
         sequences = SequenceDataset(args.data, train_config.sequence_length)
         recorder = TrainRecorder(args.rrd, sequences[0])
+    finished = False
     try:
         result = trainer.train(args.data, args.out, model_config, train_config,
                                resume=args.resume, progress=True, logger=recorder,
                                device=device)
+        finished = True
     except (trainer.CheckpointError, ValueError) as error:
         raise CommandError(str(error)) from error
     finally:
         if recorder is not None:
-            recorder.close()
+            recorder.close(finished)
     print(f"trained {result['step']} steps: loss {result.get('loss', float('nan')):.3f} "
           f"(KL {result.get('kl', float('nan')):.3f}, NLL {result.get('nll', float('nan')):.3f}); "
           f"run in {pathlib.Path(args.out).resolve()}")
@@ -713,9 +715,9 @@ def cmd_experiment(args) -> None:
                                            ("--only-seeds", args.only_seeds),
                                            ("--workers", args.workers), ("--ray", args.ray))
                   if value is not None]
-        if chosen:
-            raise CommandError(f"--report runs nothing and reports every stored cell; "
-                               f"{', '.join(chosen)} choose what to run: drop them")
+        if chosen:  # the run's own command with --report added is a natural thing to type
+            print(f"note: --report runs nothing and reports every stored cell; "
+                  f"{', '.join(chosen)} (which choose what to run) are ignored", file=sys.stderr)
         if not (out / "cells").is_dir():
             raise CommandError(f"{out} holds no experiment (no cells folder); run it first "
                                f"without --report")
@@ -794,10 +796,12 @@ def cmd_demo(args) -> None:
     present = {entry.name for entry in out.iterdir()} if out.exists() else set()
     if present and not args.overwrite:
         raise CommandError(f"{out} is not empty; pass --overwrite or another --out")
-    if present - set(DEMO_OUTPUTS):  # --overwrite replaces a demo's files, nothing else
-        raise CommandError(f"refusing to overwrite {out}: it holds "
-                           f"{', '.join(sorted(present - set(DEMO_OUTPUTS)))}, which a demo "
-                           f"does not write (a demo folder holds {', '.join(DEMO_OUTPUTS)})")
+    # --overwrite replaces a demo's files, and what a stopped demo left, nothing else
+    foreign = sorted(name for name in present - set(DEMO_OUTPUTS) - {"agent.partial.rrd"}
+                     if not name.startswith("."))  # an interrupted atomic write's temporary
+    if foreign:
+        raise CommandError(f"refusing to overwrite {out}: it holds {', '.join(foreign)}, which "
+                           f"a demo does not write (a demo folder holds {', '.join(DEMO_OUTPUTS)})")
     env_id = DEMO_VARIANTS[args.variant]
     data, run = out / "data", out / "model"
     if run.exists():

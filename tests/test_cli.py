@@ -151,6 +151,10 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
                  "--preset", "debug", "--rrd", str(recording)]) == 2
     assert "--resume" in capsys.readouterr().err
     assert recording.read_bytes() == b"an earlier recording"
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
+                 "--preset", "debug", "--resume", "--seed", "1", "--rrd", str(recording)]) == 2
+    assert "seed was 0, now 1" in capsys.readouterr().err
+    assert recording.read_bytes() == b"an earlier recording"  # a refused run publishes nothing
     (tmp_path / "not-minari").mkdir()
     (tmp_path / "not-minari" / "metadata.json").write_text("{}")
     assert main(["train", "testbed/MountainCar-v1", "--data", str(tmp_path / "not-minari"),
@@ -344,9 +348,9 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert (out / "agent.rrd").stat().st_size > 0 and (out / "model" / "preference.json").is_file()
     assert main(["demo", "--out", str(out)]) == 2  # an existing demo is not overwritten
     assert "--overwrite" in capsys.readouterr().err
-    from testbed.cli import DEMO_OUTPUTS
+    from testbed import cli
 
-    assert sorted(p.name for p in out.iterdir()) == sorted(DEMO_OUTPUTS)
+    assert sorted(p.name for p in out.iterdir()) == sorted(cli.DEMO_OUTPUTS)
     mine = tmp_path / "mine"  # --overwrite replaces a demo, not a folder of other things
     (mine / "model").mkdir(parents=True)
     (mine / "notes.txt").write_text("mine")
@@ -354,6 +358,19 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert "refusing to overwrite" in capsys.readouterr().err and (mine / "model").is_dir()
     assert main(["demo", "--out", str(mine / "notes.txt")]) == 2
     assert "is a file" in capsys.readouterr().err
+    (out / "agent.partial.rrd").write_bytes(b"a stopped demo's recording")
+    (out / ".agent.mp4.x1.mp4").write_bytes(b"a killed video write")
+    args = cli.build_parser().parse_args(["demo", "--out", str(out), "--overwrite"])
+
+    class Started(Exception):
+        pass
+
+    def first_step():
+        raise Started
+
+    monkeypatch.setattr(cli, "build_parser", first_step)  # stop where the demo's steps begin
+    with pytest.raises(Started):  # what a stopped demo left does not block --overwrite
+        cli.cmd_demo(args)
 
 
 def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):

@@ -565,8 +565,10 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert "2 of 36 cells (6 arms x 2 budgets x 3 seeds)" in capsys.readouterr().out
     for extra in (["--agents", "dqn-state"], ["--budgets", "2"], ["--only-seeds", "0"],
                   ["--workers", "2"], ["--ray"]):
-        assert main([*base, "--report", *extra]) == 2
-        assert f"{extra[0]} choose what to run: drop them" in capsys.readouterr().err
+        assert main([*base, "--report", *extra]) == 0  # said, not silently dropped
+        captured = capsys.readouterr()
+        assert f"stored cell; {extra[0]} (which choose what to run) are ignored" in captured.err
+        assert "2 of 36 cells" in captured.out
     assert main([*base, "--ray", "--workers", "2"]) == 2
     assert "give one of them" in capsys.readouterr().err
 

@@ -187,7 +187,9 @@ def load_risk_metric(path, state_size: int) -> RiskMetric | None:
     try:
         return RiskMetric.from_json(data["risk_metric"], state_size)
     except (KeyError, TypeError, ValueError) as error:
-        raise ValueError(f"{path} holds a bad risk metric: {error}") from error
+        raise ValueError(f"{path} holds a bad risk metric: {error}; rebuild it with "
+                         "--from-expert (an LSTM model's metric covered its memory too before "
+                         "2026-12-20)") from error
 
 
 def bayes_first_belief(model: StateSpaceModel, initial_states: torch.Tensor,

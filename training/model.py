@@ -129,6 +129,12 @@ def mlp(inputs: int, hidden: int, layers: int) -> nn.Sequential:
     return nn.Sequential(*modules)
 
 
+def mlp_width(inputs: int, config: ModelConfig) -> int:
+    """What :func:`mlp` of ``config``'s hidden layers puts out: its inputs when it has none
+    (a head read straight from them, as the warehouse LSTM's)."""
+    return config.hidden_size if config.hidden_layers else inputs
+
+
 class ConvEncoder(nn.Module):
     """Table A1's posterior convolutions: 3x3, stride 2, leaky ReLU; flattened features."""
 
@@ -214,13 +220,11 @@ class StateSpaceModel(nn.Module):
         #: stochastic state (an LSTM's memory spreads only by the noise floor; in a KL its
         #: 2H dimensions would outweigh the state's)
         self.risk_size = size
+        inputs = recurrent or size + self.action_size  # the LSTM's output, or (s, a)
         if recurrent:
             self.transition_cell = nn.LSTMCell(size + self.action_size, recurrent)
-            self.transition_net = mlp(recurrent, config.hidden_size, config.hidden_layers)
-        else:
-            self.transition_net = mlp(size + self.action_size, config.hidden_size,
-                                      config.hidden_layers)
-        self.transition_head = GaussianHead(config.hidden_size, size, config.min_std)
+        self.transition_net = mlp(inputs, config.hidden_size, config.hidden_layers)
+        self.transition_head = GaussianHead(mlp_width(inputs, config), size, config.min_std)
         size = self.state_dim  # what the posterior and likelihood read
         if self.is_image:
             self.encoder = ConvEncoder(config.encoder_channels, config.image_size)
@@ -237,14 +241,13 @@ class StateSpaceModel(nn.Module):
             )
         else:
             observation_size = self.observation_shape[0]
-            self.posterior_net = mlp(
-                size + self.action_size + observation_size, config.hidden_size, config.hidden_layers
-            )
-            self.posterior_head = GaussianHead(config.hidden_size, config.state_size,
+            inputs = size + self.action_size + observation_size
+            self.posterior_net = mlp(inputs, config.hidden_size, config.hidden_layers)
+            self.posterior_head = GaussianHead(mlp_width(inputs, config), config.state_size,
                                                config.min_std)
             self.likelihood_net = mlp(size, config.hidden_size, config.hidden_layers)
             self.likelihood_head = GaussianHead(
-                config.hidden_size, observation_size, config.min_std
+                mlp_width(size, config), observation_size, config.min_std
             )
 
     # ----- the three distributions --------------------------------------------------------------

@@ -287,7 +287,9 @@ def train(
                 f"{checkpoint_path} was trained on dataset "
                 f"{payload['dataset_fingerprint']}, not {dataset.fingerprint}"
             )
-        if payload["model_config"] != json.dumps(model_config.to_json(), sort_keys=True):
+        # read through ModelConfig, so fields added since the run was saved take their defaults
+        saved_model = ModelConfig.from_json(json.loads(payload["model_config"]))
+        if _as_json(saved_model) != _as_json(model_config):
             raise CheckpointError(
                 "--resume must use the model configuration of the run "
                 f"(saved: {payload['model_config']})"
@@ -325,7 +327,7 @@ def train(
                 "optimiser": optimiser.state_dict(),
                 "sampler_rng": sampler.get_state(),
                 "torch_rng": torch.get_rng_state(),
-                "model_config": json.dumps(model_config.to_json(), sort_keys=True),
+                "model_config": _as_json(model_config),
                 "train_config": json.dumps(train_config.to_json(), sort_keys=True),
                 "dataset_fingerprint": dataset.fingerprint,
                 "spaces": signature,
@@ -406,6 +408,10 @@ def _truncate_metrics(path: pathlib.Path, step: int) -> None:
         line for line in path.read_text().splitlines() if line and json.loads(line)["step"] <= step
     ]
     atomic.write_text(path, "".join(line + "\n" for line in kept))
+
+
+def _as_json(config: ModelConfig) -> str:
+    return json.dumps(config.to_json(), sort_keys=True)
 
 
 #: settings a resumed run may change: how long it runs and what it logs, not what it learns

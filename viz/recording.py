@@ -361,8 +361,10 @@ class TrainRecorder:
             self.stream.log("reconstruction/mse", rr.Scalars(error))
         model.train(was_training)
 
-    def close(self) -> None:
-        _finish(self.stream, self._file)
+    def close(self, finished: bool = True) -> None:
+        """End the recording; unless ``finished`` (training failed or was stopped) it stays
+        NAME.partial.rrd and an earlier NAME.rrd is kept."""
+        _finish(self.stream, self._file if finished else None)
 
 
 def _save_beside(stream: rr.RecordingStream, path, **save) -> tuple[pathlib.Path, pathlib.Path]:

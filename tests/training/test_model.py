@@ -1,6 +1,7 @@
 """The state-space model, its free-energy loss and the trainer's checkpoints."""
 
 import dataclasses
+import json
 import math
 
 import gymnasium as gym
@@ -142,6 +143,33 @@ def test_resume_refuses_changed_training_settings_and_keeps_the_run(vector_datas
     longer = dataclasses.replace(train_config, steps=20, log_every=5, minutes=5.0)
     assert train(vector_dataset, run, model_config, longer, cache_root=tmp_path,
                  resume=True)["step"] == 20
+
+
+def test_a_run_saved_before_a_model_field_existed_resumes(vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 10
+    run = tmp_path / "run"
+    train(vector_dataset, run, model_config, train_config, cache_root=tmp_path)
+    payload = torch.load(run / "checkpoint.pt", weights_only=True)
+    older = json.loads(payload["model_config"])
+    del older["decoder_base_channels"]  # a field added on 2026-12-20
+    payload["model_config"] = json.dumps(older, sort_keys=True)
+    torch.save(payload, run / "checkpoint.pt")
+    train_config.steps = 20
+    assert train(vector_dataset, run, model_config, train_config, cache_root=tmp_path,
+                 resume=True)["step"] == 20
+    with pytest.raises(CheckpointError, match="model configuration of the run"):
+        train(vector_dataset, run, dataclasses.replace(model_config, state_size=5),
+              dataclasses.replace(train_config, steps=30), cache_root=tmp_path, resume=True)
+
+
+def test_a_head_read_straight_from_the_lstm_takes_its_width(tmp_path):
+    space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    model_config, _ = preset("paper", space, "testbed/WarehouseDiscrete-v0")
+    model_config.recurrent_size = 64  # testbed train --recurrent-size 64 on the paper preset
+    model = StateSpaceModel(space, gym.spaces.Discrete(3), model_config)
+    assert model.transition(torch.zeros(2, model.state_dim), torch.zeros(2, 3)).mean.shape == (
+        2, 128 + 2 * 64)
 
 
 def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actions():
