@@ -646,11 +646,8 @@ def _check_run_outputs(args) -> None:
 def _sha256(path: pathlib.Path) -> str:
     import hashlib
 
-    digest = hashlib.sha256()
     with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
+        return hashlib.file_digest(file, "sha256").hexdigest()
 
 
 def _run_env_id(run) -> str | None:
