@@ -413,14 +413,19 @@ def cmd_evaluate_model(args) -> None:
     print(json.dumps(result, indent=None if args.json else 1))
 
 
-def _run_env_kwargs(run_dir) -> dict:
-    """The observation settings the model was trained with: from the run's config.json, or,
-    for runs trained before it kept them, from its dataset's metadata."""
+def _run_settings(run_dir) -> dict:
+    """The run's config.json: its model, training, data and environment."""
     config = pathlib.Path(run_dir) / "config.json"
     if not config.is_file():
         raise CommandError(f"{run_dir} is not a training run (no config.json); "
                            "make one with testbed train")
-    settings = json.loads(config.read_text())
+    return json.loads(config.read_text())
+
+
+def _run_env_kwargs(run_dir) -> dict:
+    """The observation settings the model was trained with: from the run's config.json, or,
+    for runs trained before it kept them, from its dataset's metadata."""
+    settings = _run_settings(run_dir)
     if "env_kwargs" in settings.get("environment", {}):
         return dict(settings["environment"]["env_kwargs"])
     data = pathlib.Path(settings["data"])
@@ -652,14 +657,13 @@ def _sha256(path: pathlib.Path) -> str:
 
 def _run_env_id(run) -> str | None:
     """The env id the run's dataset was recorded from (its config.json), if it says."""
-    settings = json.loads((pathlib.Path(run) / "config.json").read_text())
-    return settings.get("environment", {}).get("env_id")
+    return _run_settings(run).get("environment", {}).get("env_id")
 
 
 def _training_data(run, option: str) -> str:
     """The dataset folder the run was trained on (``RUN/config.json`` names it), for
     ``option``, which reads it."""
-    data = json.loads((pathlib.Path(run) / "config.json").read_text()).get("data")
+    data = _run_settings(run).get("data")
     if not data or not pathlib.Path(data).is_dir():
         raise CommandError(f"{option} reads the run's training data, and "
                            f"{data!r} (from {run}/config.json) is not a dataset folder")
