@@ -139,3 +139,61 @@ def test_videos_plots_checkpoints_and_preferences_are_readable_as_plain_files_wo
         {path.name: oct(mode) for path in written}
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(
         ["plain", "metrics.jsonl", *(p.name for p in written)])  # no temporary left
+
+
+def test_an_odd_sized_mp4_is_encoded_and_a_failed_encode_keeps_the_earlier_video(tmp_path,
+                                                                                  monkeypatch):
+    import imageio.v3 as iio
+    import numpy as np
+
+    from viz import video
+
+    path = tmp_path / "a.mp4"
+    frames = [np.full((9, 11, 3), 200, np.uint8)] * 3  # libx264's yuv420p refuses odd sizes
+    video.write_video(frames, path, fps=5)
+    assert iio.imread(path).shape == (3, 10, 12, 3)  # the last row and column repeated
+    earlier = path.read_bytes()
+    monkeypatch.setattr(video.iio, "imwrite", lambda *args, **kwargs: None)  # writes nothing
+    with pytest.raises(ValueError, match="wrote nothing"):
+        video.write_video(frames, path, fps=5)
+    assert path.read_bytes() == earlier
+
+
+def test_scene_colours_are_the_ones_mujoco_draws_materials_and_randomised_rgba_alike():
+    import mujoco
+    import numpy as np
+
+    from viz.recording import DEFAULT_GEOM_RGBA, _geom_colour
+
+    env = gym.make("testbed/Warehouse-v0", obs_mode="state")
+    env.reset(seed=0)
+    physics = env.unwrapped.physics
+    model, data = physics.model, physics.data
+    scene = mujoco.MjvScene(model, maxgeom=10_000)
+    mujoco.mjv_updateScene(model, data, mujoco.MjvOption(), None, mujoco.MjvCamera(),
+                           mujoco.mjtCatBit.mjCAT_ALL, scene)
+    drawn = {int(g.objid): g.rgba for g in scene.geoms[:scene.ngeom]
+             if g.objtype == mujoco.mjtObj.mjOBJ_GEOM}
+    with_material = [g for g in drawn if model.geom_matid[g] >= 0]
+    recoloured = [g for g in with_material
+                  if not np.array_equal(model.geom_rgba[g], DEFAULT_GEOM_RGBA)]
+    assert recoloured and len(with_material) > len(recoloured)  # both kinds are checked
+    for geom, rgba in drawn.items():
+        expected = (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
+        assert np.array_equal(_geom_colour(model, geom), expected), model.geom(geom).name
+    env.close()
+
+
+def test_the_blueprint_gives_each_policys_imagined_picture_a_view_of_its_own():
+    from viz.recording import blueprint
+
+    def views(container):
+        for item in container.contents:
+            yield from views(item) if hasattr(item, "kind") else [item]
+
+    layout = blueprint(True, ["forward", "left"])
+    origins = {str(view.origin) for view in views(layout.root_container)}
+    assert {"plan/imagined/forward", "plan/imagined/left"} <= origins
+    assert "plan/imagined" not in origins  # one 2D view stacked the pictures on one another
+    vector = {str(view.origin) for view in views(blueprint(False, ["left"]).root_container)}
+    assert not any(origin.startswith("plan/imagined") for origin in vector)

@@ -39,9 +39,19 @@ def _image(tensor: torch.Tensor) -> np.ndarray:
     return (array * 255 + 0.5).astype(np.uint8)
 
 
-def blueprint(image_observations: bool) -> rrb.Blueprint:
-    """Real, reconstructed and imagined side by side; the plan panel; the belief series."""
+def blueprint(image_observations: bool, policy_labels=()) -> rrb.Blueprint:
+    """Real, reconstructed and imagined side by side; the plan panel; the belief series.
+    Each policy's imagined picture gets a view of its own (images logged to one 2D view
+    would cover one another)."""
     view = rrb.Spatial2DView if image_observations else rrb.TimeSeriesView
+    if image_observations and policy_labels:
+        per_policy = rrb.Horizontal(*(rrb.Spatial2DView(origin=f"plan/imagined/{label}",
+                                                        name=f"imagined: {label}")
+                                      for label in policy_labels))
+    elif image_observations:
+        per_policy = rrb.Spatial2DView(origin="plan/imagined", name="imagined per policy")
+    else:
+        per_policy = rrb.TimeSeriesView(origin="plan/G", name="G over time")
     return rrb.Blueprint(
         rrb.Vertical(
             rrb.Horizontal(view(origin="real", name="real"),
@@ -49,12 +59,12 @@ def blueprint(image_observations: bool) -> rrb.Blueprint:
                            view(origin="imagined", name="imagined (open loop)"),
                            view(origin="preference", name="preferred"),),
             rrb.Horizontal(rrb.BarChartView(origin="plan/G", name="G per policy"),
-                           rrb.BarChartView(origin="plan/risk", name="risk"),
-                           rrb.BarChartView(origin="plan/ambiguity", name="ambiguity"),
+                           # G adds each policy's softmax-weighted subtree to these
+                           rrb.BarChartView(origin="plan/risk", name="risk, first K steps"),
+                           rrb.BarChartView(origin="plan/ambiguity",
+                                            name="ambiguity, first K steps"),
                            rrb.GraphView(origin="plan/tree", name="search tree"),
-                           rrb.Spatial2DView(origin="plan/imagined", name="imagined per policy")
-                           if image_observations else
-                           rrb.TimeSeriesView(origin="plan/G", name="G over time")),
+                           per_policy),
             rrb.Horizontal(rrb.TimeSeriesView(origin="belief", name="belief"),
                            rrb.Spatial3DView(origin="scene", name="scene")),
         ),
@@ -83,13 +93,15 @@ class RunRecorder:
         if path or spawn or connect:
             self.stream = rr.RecordingStream(application, make_default=False)
         self._file = None
+        layout = blueprint(self.images, policy_labels)
         if path:
-            self._file = _save_beside(self.stream, path, default_blueprint=blueprint(self.images))
+            self._file = _save_beside(self.stream, path, default_blueprint=layout)
         elif spawn:
-            self.stream.spawn(default_blueprint=blueprint(self.images))
+            self.stream.spawn(default_blueprint=layout)
         elif connect:
-            self.stream.connect_grpc(connect, default_blueprint=blueprint(self.images))
-        self.step = 0
+            self.stream.connect_grpc(connect, default_blueprint=layout)
+        self.step = 0  # the timeline's step of the latest observation logged
+        self._stepped = False
         self._imagined: torch.Tensor | None = None
         self._decisions = 0
         self._scene_geoms: list[tuple[int, str]] = []
@@ -133,7 +145,11 @@ class RunRecorder:
     @torch.no_grad()
     def log_step(self, observation, agent) -> None:
         """After ``agent.act(observation)``: the observation, its reconstruction from the
-        filtered belief, the open-loop imagination and the posterior and prior."""
+        filtered belief, the open-loop imagination and the posterior and prior. It opens a
+        step on the timeline: a :meth:`log_scene` after it lands beside this observation."""
+        if self._stepped:
+            self.step += 1
+        self._stepped = True
         self._tick()
         model = self.model
         prepared = model.prepare_observations(torch.as_tensor(np.asarray(observation))[None])[0]
@@ -165,10 +181,10 @@ class RunRecorder:
         if self._decisions % self.plan_every == 0 and agent.last_plan is not None:
             self.log_plan(agent.last_plan)
         self._decisions += 1
-        self.step += 1
 
     def log_plan(self, plan: Plan) -> None:
-        """One decision: G, risk and ambiguity per root policy, the tree, imagined outcomes."""
+        """One decision: G per root policy, and the risk and ambiguity of its first K steps
+        (G adds its softmax-weighted subtree), the tree, imagined outcomes."""
         root = plan.levels[0]
         risk = root["risk"].sum(1).tolist()
         ambiguity = root["ambiguity"].sum(1).tolist()
@@ -249,9 +265,16 @@ class RunRecorder:
             _finish(self.stream, self._file)
 
 
+#: a geom's rgba until it is given one; only then does MuJoCo draw its material's colour
+DEFAULT_GEOM_RGBA = np.array([0.5, 0.5, 0.5, 1.0], np.float32)
+
+
 def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:
+    """The colour MuJoCo draws: the geom's own rgba, or its material's while it has none."""
     material = model.geom_matid[geom]
-    rgba = model.mat_rgba[material] if material >= 0 else model.geom_rgba[geom]
+    rgba = model.geom_rgba[geom]
+    if material >= 0 and np.array_equal(rgba, DEFAULT_GEOM_RGBA):
+        rgba = model.mat_rgba[material]
     return (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
 
 

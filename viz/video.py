@@ -26,6 +26,8 @@ def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:
     stack = np.stack(list(frames))
     if stack.ndim != 4 or stack.shape[-1] != 3 or stack.dtype != np.uint8:
         raise ValueError(f"frames must be (T, H, W, 3) uint8, got {stack.shape} {stack.dtype}")
+    if path.suffix.lower() == ".mp4":
+        stack = _even_sized(stack)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic.replacing(path, suffix=path.suffix) as temporary:
         if path.suffix.lower() == ".gif":
@@ -33,7 +35,19 @@ def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:
         else:
             iio.imwrite(temporary, stack, extension=".mp4", fps=fps, codec="libx264",
                         macro_block_size=1)
+        # ffmpeg reports a refused encoder on its stderr and leaves an empty file behind
+        if pathlib.Path(temporary).stat().st_size == 0:
+            raise ValueError(f"encoding {path} wrote nothing (frames {stack.shape}); the "
+                             "earlier file, if any, is kept")
     return path
+
+
+def _even_sized(stack: np.ndarray) -> np.ndarray:
+    """H.264 in yuv420p needs an even height and width: repeat the last row or column."""
+    pad_height, pad_width = stack.shape[1] % 2, stack.shape[2] % 2
+    if not (pad_height or pad_width):
+        return stack
+    return np.pad(stack, ((0, 0), (0, pad_height), (0, pad_width), (0, 0)), mode="edge")
 
 
 def strip(*frames: np.ndarray, gap: int = 2) -> np.ndarray:
