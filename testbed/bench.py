@@ -8,6 +8,7 @@ the same run as the reference.
 from __future__ import annotations
 
 import copy
+import functools
 import gc
 import json
 import os
@@ -44,6 +45,22 @@ def _rate(env: gym.Env, steps: int, seed: int) -> float:
 def _row(name, unit, samples, **extra) -> dict:
     return {"name": name, "unit": unit, "median": statistics.median(samples),
             "min": min(samples), "max": max(samples), "repeats": len(samples), **extra}
+
+
+def _ratio_row(name, numerators, denominators, **extra) -> dict:
+    """Repeat i's ratio of two measurements' i-th samples (taken side by side where the
+    caller interleaves them, so that both saw the same machine), summarised as :func:`_row`
+    summarises samples."""
+    if len(numerators) != len(denominators):
+        raise ValueError(f"a ratio pairs repeats: {len(numerators)} against {len(denominators)}")
+    return _row(name, "x", [a / b for a, b in zip(numerators, denominators, strict=True)],
+                **extra)
+
+
+def _missing_row(name, unit, reason: str, **extra) -> dict:
+    """A row that could not be measured: the same keys as :func:`_row`, with None values."""
+    return {"name": name, "unit": unit, "median": None, "min": None, "max": None,
+            "repeats": 0, "renderer": reason, **extra}
 
 
 def _scene(env) -> dict:
@@ -112,14 +129,20 @@ def generation_rows(env_id: str, episodes: int, repeats: int) -> list[dict]:
         rows.append(_row(f"{env_id} generate, pixels, {workers} worker(s)", "frames/s", samples,
                          renderer=renderer, cpu=f"{workers} process(es)",
                          ratio_to_bare=round(ratio, 3)))
-    speedup = statistics.median(rates[2]) / statistics.median(rates[1])
-    rows.append(_row(f"{env_id} generate, 2 workers over 1", "x", [speedup], renderer=renderer,
-                     cpu="2 processes"))
+    rows.append(_ratio_row(f"{env_id} generate, 2 workers over 1", rates[2], rates[1],
+                           renderer=renderer, cpu="2 processes"))
     return rows
 
 
-def training_rows(env_id: str, presets=("paper", "cpu", "debug"), steps: int = 5) -> list[dict]:
-    """Training sequences/s per preset, on small state and pixel datasets of ``env_id``.
+def _keep_rate(rates: list[float], step: int, metrics: dict, model) -> None:
+    rates.append(metrics["sequences_per_second"])
+
+
+def training_rows(env_id: str, repeats: int, presets=("paper", "cpu", "debug"),
+                  steps: int = 5) -> list[dict]:
+    """Training sequences/s per preset, on small state and pixel datasets of ``env_id``:
+    ``repeats`` windows of ``steps`` optimiser steps (one for the paper preset on pixels)
+    after a first window, which warms up, is left out.
 
     Part of the command-line layer: it composes datasets and training, importing the
     latter lazily.
@@ -140,15 +163,16 @@ def training_rows(env_id: str, presets=("paper", "cpu", "debug"), steps: int = 5
             space = minari.MinariDataset(data).observation_space
             for name in presets:
                 model_config, train_config = trainer.preset(name, space)
-                train_config.steps = 1 if (name == "paper" and mode == "pixels") else steps
-                train_config.log_every = train_config.steps
-                result = trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}",
-                                       model_config, train_config,
-                                       cache_root=pathlib.Path(folder) / "cache")
+                window = 1 if (name == "paper" and mode == "pixels") else steps
+                train_config.steps, train_config.log_every = window * (repeats + 1), window
+                rates: list[float] = []
+                trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}", model_config,
+                              train_config, cache_root=pathlib.Path(folder) / "cache",
+                              logger=functools.partial(_keep_rate, rates))
                 rows.append(_row(f"{env_id} train {mode}, preset {name} "
                                  f"({train_config.batch_size}x{train_config.sequence_length})",
-                                 "sequences/s", [result["sequences_per_second"]],
-                                 renderer="n/a", cpu=f"torch threads {torch_threads()}"))
+                                 "sequences/s", rates[1:], renderer="n/a",
+                                 cpu=f"torch threads {torch_threads()}"))
     return rows
 
 
@@ -171,15 +195,14 @@ def racing_rows(env_id: str, steps: int, repeats: int, cpu: str) -> list[dict]:
     try:
         reference = gym.make("CarRacing-v3")
     except gym.error.DependencyNotInstalled as error:
-        return rows + [{"name": "gymnasium/CarRacing-v3 (not installed)", "unit": "steps/s",
-                        "median": float("nan"), "renderer": str(error).splitlines()[0]}]
+        return rows + [_missing_row("gymnasium/CarRacing-v3 (not installed)", "steps/s",
+                                    str(error).splitlines()[0], cpu=cpu)]
     theirs = [_rate(reference, max(steps // 4, 100), r) for r in range(repeats)]
     reference.close()
     rows.append(_row("gymnasium/CarRacing-v3 pixels 96x96 (reference)", "steps/s", theirs,
                      renderer="pygame (software)", cpu=cpu))
-    ratio = statistics.median(ours) / statistics.median(theirs)
-    rows.append(_row(f"{env_id} pixels 96x96 over CarRacing-v3", "x", [ratio], **scene,
-                     renderer=renderer, cpu=cpu))
+    rows.append(_ratio_row(f"{env_id} pixels 96x96 over CarRacing-v3", ours, theirs, **scene,
+                           renderer=renderer, cpu=cpu))
     return rows
 
 
@@ -234,22 +257,20 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             belief = torch.randn(100, 4)
             stepwise = Planner(_StepByStep(model), discrete_policies(2), preference,
                                planner.config)
-            batched, unfused = [], []
-            for _ in range(repeats):  # interleaved, so that both see the same machine
+            batched, unfused, looped = [], [], []
+            for _ in range(repeats):  # interleaved, so that all three see the same machine
                 batched += _decision_ms(lambda: planner.plan(belief), 1, 10)
                 unfused += _decision_ms(lambda: stepwise.plan(belief), 1, 10)
-            looped = _decision_ms(lambda: loop_root_G(planner, belief), repeats, 3)
+                looped += _decision_ms(lambda: loop_root_G(planner, belief), 1, 3)
             name = "decision, mountain car K=30 D=3 N=100 P=2"
             rows.append(_row(f"{name}, batched", "ms", batched, renderer="n/a", cpu=cpu))
             rows.append(_row(f"{name}, unfused rollout", "ms", unfused,
                              renderer="n/a", cpu=cpu))
-            rows.append(_row(f"{name}, unfused/fused", "x",
-                             [statistics.median(unfused) / statistics.median(batched)],
-                             renderer="n/a", cpu=cpu))
+            rows.append(_ratio_row(f"{name}, unfused/fused", unfused, batched,
+                                   renderer="n/a", cpu=cpu))
             rows.append(_row(f"{name}, branch by branch", "ms", looped, renderer="n/a", cpu=cpu))
-            rows.append(_row(f"{name}, loop/batched", "x",
-                             [statistics.median(looped) / statistics.median(batched)],
-                             renderer="n/a", cpu=cpu))
+            rows.append(_ratio_row(f"{name}, loop/batched", looped, batched,
+                                   renderer="n/a", cpu=cpu))
             finer = Planner(model, discrete_policies(2), preference,  # the same 90 steps
                             PlannerConfig(horizon=15, depth=6, samples=100))
             rows.append(_row("decision, mountain car K=15 D=6 N=100 P=2, batched", "ms",
@@ -300,9 +321,8 @@ def _gpu_planner_rows(model, pixels, repeats: int, racing_cpu: list[float],
     on_gpu = _decision_ms(lambda: racing.plan(belief), repeats, 5)
     rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes, cuda", "ms", on_gpu,
                      renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu, gpu=gpu))
-    rows.append(_row("decision, racing, cpu/cuda", "x",
-                     [statistics.median(racing_cpu) / statistics.median(on_gpu)],
-                     renderer="n/a", cpu=cpu, gpu=gpu))
+    rows.append(_ratio_row("decision, racing, cpu/cuda", racing_cpu, on_gpu,
+                           renderer="n/a", cpu=cpu, gpu=gpu))
     return rows
 
 
@@ -397,9 +417,9 @@ def run(env_ids: list[str], *, steps: int, repeats: int, sizes=(64, 96),
         recording: bool = False) -> list[dict]:
     rows = []
     for env_id in env_ids if training else []:
-        rows += training_rows(env_id)
+        rows += training_rows(env_id, repeats)
     for env_id in env_ids if dataset_episodes else []:
-        rows += generation_rows(env_id, dataset_episodes, repeats=min(repeats, 3))
+        rows += generation_rows(env_id, dataset_episodes, repeats=repeats)
     original = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else None
     cpu = pin_to_one_core()
     try:
@@ -441,12 +461,14 @@ def format_table(rows: list[dict]) -> str:
     header = f"{'benchmark':<62} {'median':>10} {'unit':<9} {'geoms':>5} {'lights':>6}  renderer"
     lines = [header, "-" * len(header)]
     for row in rows:
-        lines.append(f"{row['name']:<62} {row['median']:>10.1f} {row['unit']:<9} "
+        median = "n/a" if row["median"] is None else f"{row['median']:.1f}"
+        lines.append(f"{row['name']:<62} {median:>10} {row['unit']:<9} "
                      f"{row.get('geoms', ''):>5} {row.get('lights', ''):>6}  {row['renderer']}")
     return "\n".join(lines)
 
 
 def format_json(rows: list[dict]) -> str:
-    return "\n".join(json.dumps(row, default=float) for row in rows)
+    """One JSON object a row; strict JSON (a NaN is refused, an unmeasured value is null)."""
+    return "\n".join(json.dumps(row, default=float, allow_nan=False) for row in rows)
 
 
