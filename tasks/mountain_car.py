@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any
 
 import gymnasium as gym
@@ -205,6 +206,7 @@ class MountainCarEnv(MujocoEnv):
     observation_modes = ("noisy_position", "state", PIXELS)
     observation_camera = "side"
     render_camera = "side"
+    reset_options = ("position", "velocity")  # the start, instead of drawing it
 
     def __init__(self, obs_mode: str = "noisy_position", *, continuous: bool = False,
                  position_noise: float = 0.01, initial_position_range=(-0.6, -0.4),
@@ -212,8 +214,11 @@ class MountainCarEnv(MujocoEnv):
                  image_size=64, render_size=(240, 320), render_quality: str = "fast",
                  config: MountainCarConfig | None = None):
         config = config or default_config()
-        if not (isinstance(position_noise, (int, float)) and math.isfinite(position_noise)
-                and position_noise >= 0):
+        if not isinstance(continuous, (bool, np.bool_)):  # "False" from a command line is truthy
+            raise ValueError(f"continuous must be True or False, got {continuous!r}")
+        continuous = bool(continuous)
+        if not (isinstance(position_noise, numbers.Real) and not isinstance(position_noise, bool)
+                and math.isfinite(position_noise) and position_noise >= 0):
             raise ValueError(f"position_noise must be a finite number >= 0, got {position_noise!r}")
         self.initial_position_range = _interval(initial_position_range, "initial_position_range",
                                                 (MIN_POSITION, GOAL_POSITION))
@@ -243,6 +248,16 @@ class MountainCarEnv(MujocoEnv):
             noisy = position + self.position_noise * self.np_random.standard_normal()
             return np.array([noisy], dtype=np.float32)
         return np.array([position, self.physics.car_velocity()], dtype=np.float32)
+
+    def _task_check_options(self, options):
+        for name, bounds in (("position", (MIN_POSITION, GOAL_POSITION)),
+                             ("velocity", (-MAX_START_SPEED, MAX_START_SPEED))):
+            if name in options:
+                value = options[name]
+                if isinstance(value, bool) or not isinstance(value, numbers.Real) \
+                        or not bounds[0] <= value <= bounds[1]:  # NaN fails this too
+                    raise ValueError(f"reset option {name} must be a number in "
+                                     f"[{bounds[0]}, {bounds[1]}], got {value!r}")
 
     def _task_reset(self, options):
         low, high = self.initial_position_range

@@ -22,7 +22,7 @@ from dm_control import mjcf
 
 from tasks.tracks import Track, TrackConfig, generate_track
 from testbed.assets import asset_path
-from testbed.env import PIXELS, MujocoEnv
+from testbed.env import PIXELS, MujocoEnv, settings
 from testbed.physics import GroundVehiclePhysics, load_mjcf
 
 #: The paper's three base policies (section 3.2): forward, left, right as (steer, gas, brake).
@@ -170,6 +170,7 @@ class RacingEnv(MujocoEnv):
     observation_modes = (PIXELS, "state")
     observation_camera = "follow"
     render_camera = "follow"
+    reset_options = ("track",)  # a Track to drive, instead of generating one
     #: What the state mode holds, in order.
     STATE_FIELDS = ("x", "y", "cos_yaw", "sin_yaw", "forward_speed", "lateral_speed",
                     "yaw_rate", "lateral_offset", "heading_error")
@@ -183,8 +184,8 @@ class RacingEnv(MujocoEnv):
         if not (isinstance(view_size, (int, float)) and 2.0 <= view_size <= 200.0):
             raise ValueError(f"view_size (metres across the frame) must be in [2, 200], "
                              f"got {view_size!r}")
-        self.car_config = car or CarConfig()
-        self.track_config = track or TrackConfig()
+        self.car_config = settings(CarConfig, car, "car")
+        self.track_config = settings(TrackConfig, track, "track")
         self.action_set = action_set
         self.discrete_actions = ACTION_SETS[action_set]
         self.action_labels = ACTION_LABELS.get(action_set)
@@ -201,6 +202,7 @@ class RacingEnv(MujocoEnv):
         self.track: Track | None = None
         self.visited = np.zeros(0, bool)
         self._tile, self._lateral = 0, 0.0
+        self._lap_complete = False
 
     # ----- the task's hooks ---------------------------------------------------------
     def _task_observation_space(self, mode):
@@ -213,17 +215,29 @@ class RacingEnv(MujocoEnv):
         return np.array([x, y, math.cos(yaw), math.sin(yaw), forward, lateral_speed, yaw_rate,
                          self._lateral, heading_error], dtype=np.float32)
 
+    def _task_check_options(self, options):
+        if "track" in options:
+            self._check_track(options["track"], "reset option track")
+
+    def _check_track(self, track, source: str) -> None:
+        if not isinstance(track, Track):
+            raise ValueError(f"{source} must be a Track (generate_track gives one), got "
+                             f"{type(track).__name__}")
+        if track.n_tiles > self.car_config.max_tiles:
+            raise ValueError(f"{source} has {track.n_tiles} tiles; at most "
+                             f"{self.car_config.max_tiles} fit (CarConfig.max_tiles)")
+
     def _task_reset(self, options):
-        self.track = options.get("track") or generate_track(self.np_random, self.track_config)
-        if self.track.n_tiles > self.car_config.max_tiles:
-            raise ValueError(f"track has {self.track.n_tiles} tiles; at most "
-                             f"{self.car_config.max_tiles} fit")
+        track = options.get("track") or generate_track(self.np_random, self.track_config)
+        self._check_track(track, "the generated track")  # TrackConfig can ask for too many
+        self.track = track
         self.physics.write_track(self.track, self.track_config.kerb_width)
         self._upload_road()
         start = self.track.centre[0]
         self.physics.place(float(start[0]), float(start[1]), float(self.track.heading[0]))
         self.visited = np.zeros(self.track.n_tiles, bool)
         self._tile, self._lateral = 0, 0.0
+        self._lap_complete = False
 
     def _task_apply_action(self, action):
         if self.discrete_actions is not None:
@@ -248,9 +262,9 @@ class RacingEnv(MujocoEnv):
         limit = self.track_config.playfield
         if abs(x) > limit or abs(y) > limit:
             return reward - 100.0, True
-        lap_complete = (self._tile == 0 and self.on_road
-                        and self.visited.mean() > LAP_COMPLETE_PERCENT)
-        return reward, lap_complete
+        self._lap_complete = (self._tile == 0 and self.on_road
+                              and self.visited.mean() > LAP_COMPLETE_PERCENT)
+        return reward, self._lap_complete
 
     def _task_info(self) -> dict[str, Any]:
         x, y, yaw = self.physics.pose()
@@ -259,7 +273,7 @@ class RacingEnv(MujocoEnv):
                 "tiles_visited": int(self.visited.sum()), "n_tiles": self.track.n_tiles,
                 "lap_fraction": float(self.visited.mean()), "x": x, "y": y, "yaw": yaw,
                 "speed": math.hypot(forward, lateral_speed), "lateral_offset": self._lateral,
-                "success": bool(self.visited.mean() > LAP_COMPLETE_PERCENT)}
+                "success": bool(self._lap_complete)}  # a lap, not a crash or a time-out
 
     def _task_before_render(self) -> None:
         """Put the follow camera over the car, car at the bottom centre, nose up the frame."""

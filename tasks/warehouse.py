@@ -20,7 +20,7 @@ import numpy as np
 from dm_control import mjcf
 
 from testbed.assets import asset_path
-from testbed.env import PIXELS, MujocoEnv
+from testbed.env import PIXELS, MujocoEnv, settings
 from testbed.physics import GroundVehiclePhysics, load_mjcf
 
 MODULE_LENGTH, RACK_DEPTH, RACK_HEIGHT = 2.0, 0.8, 2.0  # metres
@@ -44,6 +44,21 @@ class LayoutRanges:
     aisle_width: tuple[float, float] = (1.8, 2.4)
     cross_aisle: float = 2.5  # free floor between the rack ends and the end walls
     clutter: tuple[int, int] = (2, MAX_CLUTTER)
+
+    def __post_init__(self):
+        """Refuse ranges the scene's fixed pools of rack rows, modules and clutter cannot
+        build (a layout beyond them would lose racks silently)."""
+        for name, least, most in (("aisles", 1, MAX_ROWS - 1), ("modules", 1, MAX_MODULES),
+                                  ("clutter", 0, MAX_CLUTTER)):
+            low, high = getattr(self, name)
+            if not least <= low <= high <= most:
+                raise ValueError(f"layout {name} must be (low, high) with {least} <= low <= "
+                                 f"high <= {most} (the scene's pool), got {(low, high)}")
+        if not 0 < self.aisle_width[0] <= self.aisle_width[1]:
+            raise ValueError(f"layout aisle_width must be (low, high) metres with 0 < low <= "
+                             f"high, got {self.aisle_width}")
+        if self.cross_aisle < 0:
+            raise ValueError(f"layout cross_aisle must be >= 0 metres, got {self.cross_aisle}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -248,6 +263,7 @@ class WarehouseEnv(MujocoEnv):
     observation_modes = (PIXELS, "state", "rgbd")
     observation_camera = "robot/eye"
     render_camera = "overview"
+    reset_options = ("aisle",)  # the aisle to start in, instead of drawing it
     STATE_FIELDS = ("x", "y", "cos_yaw", "sin_yaw", "forward_speed", "yaw_rate",
                     "aisle_offset")
     REWARDS = ("none", "centred")
@@ -260,7 +276,7 @@ class WarehouseEnv(MujocoEnv):
             raise ValueError(f"action_set must be 'continuous' or 'paper', got {action_set!r}")
         if reward not in self.REWARDS:
             raise ValueError(f"reward must be one of {self.REWARDS}, got {reward!r}")
-        self.ranges = layout or LayoutRanges()
+        self.ranges = settings(LayoutRanges, layout, "layout")
         self.action_set, self.reward_kind = action_set, reward
         physics = WarehousePhysics.from_mjcf(build_scene())
         super().__init__(physics, frame_skip=20, obs_mode=obs_mode, render_mode=render_mode,
@@ -292,16 +308,30 @@ class WarehouseEnv(MujocoEnv):
         return np.array([x, y, math.cos(yaw), math.sin(yaw), forward, yaw_rate, offset],
                         dtype=np.float32)
 
+    def _task_check_options(self, options):
+        aisle = options.get("aisle")
+        fewest, most = self.ranges.aisles
+        if aisle is not None and (isinstance(aisle, bool) or not isinstance(
+                aisle, (int, np.integer)) or not 0 <= aisle < most):
+            raise ValueError(f"reset option aisle must be an aisle index, 0 to {most - 1} "
+                             f"(layouts have {fewest} to {most} aisles), got {aisle!r}")
+
     def _task_reset(self, options):
+        aisle = options.get("aisle")
+        fewest = self.ranges.aisles[0]
         for _ in range(100):
             layout = draw_layout(self.np_random, self.ranges)
             if not layout_problems(layout):
                 break
         else:
             raise RuntimeError(f"no drivable layout in 100 draws from {self.ranges}")
+        if aisle is not None and aisle >= layout.aisles:
+            raise ValueError(f"reset option aisle={aisle}, but this reset's layout has "
+                             f"{layout.aisles} aisles (0 to {layout.aisles - 1}); aisles 0 to "
+                             f"{fewest - 1} exist in every layout")
         self.layout = layout
         self._build(layout)
-        aisle = int(options.get("aisle", self.np_random.integers(layout.aisles)))
+        aisle = int(self.np_random.integers(layout.aisles) if aisle is None else aisle)
         direction = 1.0 if self.np_random.random() < 0.5 else -1.0
         x = float(self.np_random.uniform(-0.6, 0.6) * layout.half_length)
         self.physics.place(x, float(layout.aisle_y[aisle]), 0.0 if direction > 0 else math.pi)

@@ -24,7 +24,7 @@ EXAMPLES = """examples:
   testbed info
   testbed render testbed/MountainCar-v1 --policy expert --steps 200 --out car.gif
   testbed bench --json
-  testbed generate testbed/MountainCar-v1 --episodes 100 --policy switching --seed 0 \
+  testbed generate testbed/MountainCar-v1 --episodes 100 --policy switching --seed 0 \\
       --workers 2 --out data/mc-switching
   testbed dataset info data/mc-switching
   testbed demo --out runs/demo
@@ -476,6 +476,11 @@ def cmd_run(args) -> None:
     if args.max_steps:
         env_kwargs["max_episode_steps"] = args.max_steps
     env = gym.make(env_id, **env_kwargs)
+    if reset_options and hasattr(env.unwrapped, "check_reset_options"):
+        try:  # refused now, not at the first episode after the demonstration
+            env.unwrapped.check_reset_options(reset_options)
+        except ValueError as error:
+            raise CommandError(f"--reset-option: {error}") from error
     torch.manual_seed(args.seed)
     try:
         model = load_model(checkpoint, env.observation_space, env.action_space)

@@ -9,6 +9,7 @@ termination and the ground truth that goes in ``info``.
 
 from __future__ import annotations
 
+import dataclasses
 from typing import Any
 
 import gymnasium as gym
@@ -22,11 +23,32 @@ PIXELS = "pixels"
 
 def _image_size(value, name: str) -> tuple[int, int]:
     """Accept ``64`` or ``(height, width)``; reject anything else with the reason."""
-    size = (value, value) if isinstance(value, (int, np.integer)) else tuple(value)
+    try:
+        size = (value, value) if isinstance(value, (int, np.integer)) else tuple(value)
+    except TypeError:  # 64.0, None
+        size = ()
     if len(size) != 2 or not all(isinstance(s, (int, np.integer)) and 8 <= s <= 4096 for s in size):
         raise ValueError(f"{name} must be an int or (height, width) of ints in [8, 4096], "
                          f"got {value!r}")
     return int(size[0]), int(size[1])
+
+
+def settings(kind, value, name: str):
+    """``value`` as the settings dataclass ``kind``: itself, None for the defaults, or a dict
+    of its fields (as ``--env-kwarg car='{"frame_skip": 2}'`` gives it; lists become tuples)."""
+    if value is None:
+        return kind()
+    if isinstance(value, dict):
+        try:
+            return kind(**{key: tuple(item) if isinstance(item, list) else item
+                           for key, item in value.items()})
+        except TypeError as error:
+            fields = ", ".join(field.name for field in dataclasses.fields(kind))
+            raise ValueError(f"{name}: {error}; {kind.__name__} has {fields}") from error
+    if not isinstance(value, kind):
+        raise ValueError(f"{name} must be a {kind.__name__} or a dict of its fields, got "
+                         f"{type(value).__name__}")
+    return value
 
 
 class MujocoEnv(gym.Env):
@@ -42,6 +64,8 @@ class MujocoEnv(gym.Env):
     render_camera: str = ""
     #: names of the discrete actions, for tables and plots (None for continuous actions)
     action_labels: tuple[str, ...] | None = None
+    #: the keys ``reset(options=...)`` accepts; any other is refused (a typo is not ignored)
+    reset_options: tuple[str, ...] = ()
 
     def __init__(self, physics: Physics, *, frame_skip: int, obs_mode: str,
                  render_mode: str | None = None, image_size=64, render_size=(240, 320),
@@ -65,6 +89,7 @@ class MujocoEnv(gym.Env):
         self._observation_renderer: CameraRenderer | None = None
         self._video_renderer: CameraRenderer | None = None
         self._depth_renderer: CameraRenderer | None = None
+        self._reset_failed = False
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
         self.observation_space = (self._pixel_space() if obs_mode == PIXELS
                                   else self._task_observation_space(obs_mode))
@@ -75,6 +100,9 @@ class MujocoEnv(gym.Env):
 
     def _task_observation(self, mode: str) -> np.ndarray:
         raise NotImplementedError
+
+    def _task_check_options(self, options: dict[str, Any]) -> None:
+        """Refuse bad ``reset`` option values before anything is reset."""
 
     def _task_reset(self, options: dict[str, Any]) -> None:
         """Randomise the initial state from ``self.np_random``."""
@@ -100,13 +128,30 @@ class MujocoEnv(gym.Env):
         return self.physics.timestep * self.frame_skip
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        options = dict(options or {})
+        self.check_reset_options(options)
         super().reset(seed=seed)
+        self._reset_failed = True  # until the task's reset has finished
         self.physics.reset()
-        self._task_reset(dict(options or {}))
+        self._task_reset(options)
         self.physics.forward()
+        self._reset_failed = False
         return self._observation(), self._task_info()
 
+    def check_reset_options(self, options: dict[str, Any]) -> None:
+        """Raise ValueError for a key not in ``reset_options`` or a value the task refuses;
+        ``reset`` calls it before changing anything, a command line before any work."""
+        unknown = sorted(set(options) - set(self.reset_options))
+        if unknown:
+            accepted = ", ".join(self.reset_options) or "none"
+            raise ValueError(f"unknown reset option(s) {', '.join(map(repr, unknown))}; "
+                             f"{type(self).__name__} accepts {accepted}")
+        self._task_check_options(options)
+
     def step(self, action):
+        if self._reset_failed:
+            raise RuntimeError("the last reset() failed, so the episode is half-built; call "
+                               "reset() again before step()")
         self._check_action(action)
         self._task_apply_action(action)
         self.physics.step(self.frame_skip)

@@ -107,9 +107,15 @@ def test_numbers_out_of_range_name_the_flag_and_the_range(argv, message, capsys,
 def test_bench_json_rows_have_name_unit_median(capsys):
     assert main(["bench", "--steps", "50", "--repeats", "2", "--memory-resets", "20",
                  "--dataset-episodes", "2", "--json"]) == 0
-    rows = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    def refuse(constant):
+        raise ValueError(f"{constant} is not JSON")
+
+    printed = capsys.readouterr().out.splitlines()
+    rows = [json.loads(line, parse_constant=refuse) for line in printed]
     names = [row["name"] for row in rows]
     assert "gymnasium/MountainCar-v0 state" in names
+    speedup = next(row for row in rows if row["name"].endswith("generate, 2 workers over 1"))
+    assert speedup["repeats"] == 2 and speedup["min"] <= speedup["median"] <= speedup["max"]
     assert "testbed/MountainCar-v1 pixels 64x64" in names
     assert "testbed/MountainCar-v1 pixels 96x96" in names
     assert "testbed/MountainCar-v1 generate, pixels, 2 worker(s)" in names
@@ -173,6 +179,27 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
                  str(tmp_path / "clipped"), "--preset", "debug", "--clip-grad-norm", "5"]) == 0
     assert json.loads((tmp_path / "clipped" / "config.json").read_text())["train"][
         "clip_grad_norm"] == 5
+
+
+def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up():
+    from testbed import bench
+
+    rows = bench.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=2)
+    assert [row["name"].split(", preset")[0] for row in rows] == [
+        "testbed/MountainCar-v1 train state", "testbed/MountainCar-v1 train pixels"]
+    for row in rows:
+        assert row["repeats"] == 3 and 0 < row["min"] <= row["median"] <= row["max"]
+
+
+def test_an_unmeasured_bench_row_is_strict_json_and_shown_as_such():
+    from testbed import bench
+
+    row = bench._missing_row("gymnasium/CarRacing-v3 (not installed)", "steps/s",
+                             "box2d is not installed", cpu="cpu 0")
+    measured = bench._row("x", "steps/s", [1.0, 2.0], renderer="none", cpu="cpu 0")
+    assert set(row) == set(measured)
+    assert json.loads(bench.format_json([row]))["median"] is None
+    assert "n/a" in bench.format_table([row, measured]).splitlines()[2]
 
 
 def test_bench_gives_the_process_its_cores_back():
@@ -276,6 +303,12 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--reset-option",
                  "position"]) == 2
     assert "--reset-option expects key=value" in capsys.readouterr().err
+    for option, message in (("positon=0.3", "unknown reset option(s) 'positon'"),
+                            ("position=9", "position must be a number in [-1.2, 0.45]")):
+        assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--reset-option",
+                     option, "--summary", str(tmp_path / "refused.json")]) == 2
+        assert message in capsys.readouterr().err
+    assert not (tmp_path / "refused.json").exists()
 
 
 def _debug_run(tmp_path, mode: str, episodes: int, steps: int):
@@ -298,11 +331,17 @@ def test_run_writes_a_rerun_recording_with_every_panel(tmp_path, capsys, monkeyp
     rrd = tmp_path / "run.rrd"
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
                  "--K", "3", "--D", "2", "--N", "8", "--rrd", str(rrd), "--plan-every", "5"]) == 0
-    rows = Counter()
+    rows, timeline = Counter(), {}
     for chunk in RrdReader(rrd).stream():
         rows[chunk.entity_path] += chunk.num_rows
+        if "step" in chunk.timeline_names:
+            timeline.setdefault(chunk.entity_path, []).extend(
+                chunk.to_record_batch().column("step").to_pylist())
     steps = json.loads((run / "run-summary.json").read_text())["results"][0]["steps"]
     assert rows["/real/observation/mean/0"] == steps
+    # the scene an observation was seen in sits at its step, not the next one
+    assert sorted(timeline["/real/observation/mean/0"]) == list(range(steps))
+    assert sorted(set(timeline["/scene/geoms/car_chassis"])) == list(range(steps))
     assert rows["/posterior/observation/mean/0"] == steps
     assert rows["/imagined/observation/upper/0"] == steps
     assert rows["/belief/posterior/mean/0"] == steps and rows["/belief/kl"] == steps - 1
@@ -541,3 +580,18 @@ def test_viz_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
     notes.write_text("not a recording")
     assert main(["viz", str(notes)]) == 2
     assert "is not a Rerun recording" in capsys.readouterr().err
+
+
+def test_every_example_in_the_help_is_a_command_that_parses():
+    import shlex
+
+    from testbed import cli
+
+    lines = cli.EXAMPLES.splitlines()[1:]
+    assert all(line.startswith("  testbed ") or line.startswith("      ") for line in lines)
+    assert not any("  " in line.strip() for line in lines)  # a continuation joined the lines
+    commands = " ".join(line.strip() for line in lines).replace(" \\ ", " ").split("testbed ")
+    parser = cli.build_parser()
+    for command in filter(None, (c.strip() for c in commands)):
+        assert "\\" not in command
+        parser.parse_args(shlex.split(command))  # exits on a flag that does not exist

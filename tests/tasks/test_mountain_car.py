@@ -177,6 +177,8 @@ def test_noisy_position_has_the_configured_noise():
     ({"image_size": 0}, "image_size must be"),
     ({"render_mode": "depth"}, "render_mode must be None or 'rgb_array'"),
     ({"render_quality": "ultra"}, "render_quality must be one of"),
+    ({"continuous": "False"}, "continuous must be True or False"),  # was truthy: continuous
+    ({"image_size": 64.0}, "image_size must be"),
 ])
 def test_bad_environment_arguments_are_rejected_clearly(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -227,3 +229,22 @@ def test_any_continuous_action_is_either_applied_or_rejected_before_stepping(val
             env.step(action)
         assert env.unwrapped.physics.data.time == before
 
+
+@pytest.mark.parametrize(("options", "message"), [
+    ({"position": float("nan")}, "position must be a number in"),  # crashed the process
+    ({"position": 2.0}, "position must be a number in"),  # beyond the end of the hill
+    ({"velocity": 20}, "velocity must be a number in"),
+    ({"velocity": "fast"}, "velocity must be a number in"),
+    ({"positon": 0.3}, "unknown reset option.*'positon'.*accepts position, velocity"),
+])
+def test_bad_reset_options_are_refused_before_the_episode_changes(options, message):
+    env = gym.make("testbed/MountainCar-v1", obs_mode="state")
+    first, _ = env.reset(seed=0, options={"position": -0.5})
+    env.step(1)
+    before = env.unwrapped.physics.data.qpos.copy()
+    with pytest.raises(ValueError, match=message):
+        env.reset(seed=1, options=options)
+    np.testing.assert_array_equal(env.unwrapped.physics.data.qpos, before)  # nothing reset
+    env.step(1)  # the episode goes on
+    again, _ = env.reset(seed=0, options={"position": np.float32(-0.5), "velocity": 0})
+    np.testing.assert_array_equal(again, first)

@@ -165,8 +165,37 @@ def test_demonstrator_noise_is_seeded_and_discrete_modes_get_discrete_actions():
     assert paper.action_space.contains(paper.expert_action())
 
 
+def test_a_crash_or_a_time_out_is_no_success_only_a_lap_is():
+    env = RacingEnv("state")
+    env.reset(seed=0)
+    env.visited[:int(0.98 * len(env.visited))] = True  # most of a lap driven
+    env.physics.place(env.track_config.playfield + 1.0, 0.0, 0.0)
+    _, reward, terminated, _, info = env.step(np.array([0.0, 0.0, 0.0], np.float32))
+    assert terminated and reward == pytest.approx(-100.1) and not info["success"]
+    assert info["lap_fraction"] > 0.95
+
+
 def test_bad_settings_are_refused():
     with pytest.raises(ValueError, match="view_size"):
         RacingEnv("state", view_size=0.5)
+    with pytest.raises(ValueError, match="car must be a CarConfig or a dict"):
+        RacingEnv("state", car="fast")
+    with pytest.raises(ValueError, match="track: .*TrackConfig has"):
+        RacingEnv("state", track={"radius_of_nothing": 1.0})
+    env = RacingEnv("state", car={"frame_skip": 2})  # as --env-kwarg car='{...}' gives it
+    assert env.car_config.frame_skip == 2
+    with pytest.raises(ValueError, match="reset option track must be a Track"):
+        env.reset(seed=0, options={"track": "oval"})
+    env.reset(seed=0)
+    big = generate_track(np.random.default_rng(0), TrackConfig(tile_length=0.2))
+    assert big.n_tiles > env.car_config.max_tiles
+    with pytest.raises(ValueError, match="has .* tiles; at most"):
+        env.reset(seed=1, options={"track": big})
+    env.step(np.array([0.0, 0.5, 0.0], np.float32))  # refused before anything was reset
+    small = RacingEnv("state", track={"tile_length": 0.2})  # more tiles than fit
+    with pytest.raises(ValueError, match="the generated track has"):
+        small.reset(seed=0)
+    with pytest.raises(RuntimeError, match="last reset\\(\\) failed"):
+        small.step(np.array([0.0, 0.5, 0.0], np.float32))  # a half-built episode
     with pytest.raises(ValueError, match="unknown obs_mode"):
         RacingEnv("lidar")

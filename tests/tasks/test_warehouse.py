@@ -155,3 +155,30 @@ def test_rgbd_gives_depth_in_metres_matching_the_aisle_ahead():
     centre = float(np.median(depth[14:18, 14:18]))  # straight down the aisle: the end wall
     assert centre == pytest.approx(ahead, rel=0.1)
     assert depth[-1].mean() < centre  # the floor in front is nearer
+
+
+def test_layout_ranges_the_scene_cannot_build_and_aisles_a_layout_lacks_are_refused():
+    from tasks.warehouse import MAX_ROWS, LayoutRanges
+
+    with pytest.raises(ValueError, match=rf"aisles must be .* <= {MAX_ROWS - 1}"):
+        LayoutRanges(aisles=(MAX_ROWS, MAX_ROWS))  # one more rack row than the scene holds
+    with pytest.raises(ValueError, match="clutter must be"):
+        LayoutRanges(clutter=(3, 2))
+    env = WarehouseEnv("state", layout={"aisles": [3, 3], "modules": [4, 4]})  # JSON's form
+    env.reset(seed=0)
+    assert env.layout.aisles == 3 and env.ranges.aisles == (3, 3)
+    with pytest.raises(ValueError, match=r"aisle must be an aisle index, 0 to 2"):
+        env.reset(seed=0, options={"aisle": 3})
+    with pytest.raises(ValueError, match="aisle index"):
+        env.reset(seed=0, options={"aisle": -1})  # was the last aisle, silently
+    varied = WarehouseEnv("state")  # 3 to 5 aisles: aisle 4 exists in some layouts only
+    counts = {}
+    for seed in range(12):
+        varied.reset(seed=seed)
+        counts[seed] = varied.layout.aisles
+    fewer = next(seed for seed, count in counts.items() if count < 5)
+    with pytest.raises(ValueError, match=f"this reset's layout has {counts[fewer]} aisles"):
+        varied.reset(seed=fewer, options={"aisle": 4})
+    full = next(seed for seed, count in counts.items() if count == 5)
+    varied.reset(seed=full, options={"aisle": 4})
+    assert varied.layout.aisle_of(*varied.physics.pose()[:2])[0] == 4
