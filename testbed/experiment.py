@@ -87,8 +87,8 @@ PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon":
 #: the mountain car's active-inference arms: the paper's; the absorbing goal, observation
 #: overshooting and a whitened risk on a finer tree, which leave the valley from rest; the
 #: same models planning 120 steps ahead instead of 90, which rescued three failing seeds of six
-#: on four starts (README, "Why seeds fail"); and the same models choosing between the two
-#: horizons on their own starts, apart from the evaluation's
+#: on four starts (results/protocol-1.md, "Why seeds fail"); and the same models choosing
+#: between the two horizons on their own starts, apart from the evaluation's
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
     "active-inference-plus": PLUS_ARM,
