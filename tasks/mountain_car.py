@@ -21,7 +21,7 @@ import numpy as np
 from dm_control import mjcf
 
 from testbed.assets import asset_path
-from testbed.env import PIXELS, MujocoEnv
+from testbed.env import PIXELS, MujocoEnv, settings
 from testbed.physics import Physics, load_mjcf
 
 METRES_PER_UNIT = 2.0
@@ -213,7 +213,7 @@ class MountainCarEnv(MujocoEnv):
                  initial_velocity_range=(0.0, 0.0), render_mode: str | None = None,
                  image_size=64, render_size=(240, 320), render_quality: str = "fast",
                  config: MountainCarConfig | None = None):
-        config = config or default_config()
+        config = settings(MountainCarConfig, config, "config")  # None: the calibrated task
         if not isinstance(continuous, (bool, np.bool_)):  # "False" from a command line is truthy
             raise ValueError(f"continuous must be True or False, got {continuous!r}")
         continuous = bool(continuous)

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import Any
 
 import gymnasium as gym
@@ -48,6 +49,18 @@ class LayoutRanges:
     def __post_init__(self):
         """Refuse ranges the scene's fixed pools of rack rows, modules and clutter cannot
         build (a layout beyond them would lose racks silently)."""
+        for name in ("aisles", "modules", "aisle_width", "clutter"):
+            pair = getattr(self, name)
+            if not (isinstance(pair, tuple) and len(pair) == 2 and all(
+                    isinstance(x, numbers.Real) and not isinstance(x, bool) for x in pair)):
+                raise ValueError(f"layout {name} must be a (low, high) pair of numbers, "
+                                 f"got {pair!r}")
+        for name in ("aisles", "modules", "clutter"):
+            if not all(isinstance(x, (int, np.integer)) for x in getattr(self, name)):
+                raise ValueError(f"layout {name} must be whole numbers, got {getattr(self, name)}")
+        if not isinstance(self.cross_aisle, numbers.Real) or isinstance(self.cross_aisle, bool):
+            raise ValueError(f"layout cross_aisle must be a number of metres, "
+                             f"got {self.cross_aisle!r}")
         for name, least, most in (("aisles", 1, MAX_ROWS - 1), ("modules", 1, MAX_MODULES),
                                   ("clutter", 0, MAX_CLUTTER)):
             low, high = getattr(self, name)
@@ -314,21 +327,18 @@ class WarehouseEnv(MujocoEnv):
         if aisle is not None and (isinstance(aisle, bool) or not isinstance(
                 aisle, (int, np.integer)) or not 0 <= aisle < most):
             raise ValueError(f"reset option aisle must be an aisle index, 0 to {most - 1} "
-                             f"(layouts have {fewest} to {most} aisles), got {aisle!r}")
+                             f"(layouts have {fewest} to {most} aisles; asking for one of "
+                             f"{fewest} or more draws a layout that has it), got {aisle!r}")
 
     def _task_reset(self, options):
         aisle = options.get("aisle")
-        fewest = self.ranges.aisles[0]
-        for _ in range(100):
+        for _ in range(100):  # a layout with the asked-for aisle: the draw given that it has one
             layout = draw_layout(self.np_random, self.ranges)
-            if not layout_problems(layout):
+            if not layout_problems(layout) and (aisle is None or aisle < layout.aisles):
                 break
         else:
-            raise RuntimeError(f"no drivable layout in 100 draws from {self.ranges}")
-        if aisle is not None and aisle >= layout.aisles:
-            raise ValueError(f"reset option aisle={aisle}, but this reset's layout has "
-                             f"{layout.aisles} aisles (0 to {layout.aisles - 1}); aisles 0 to "
-                             f"{fewest - 1} exist in every layout")
+            wanted = "" if aisle is None else f" with an aisle {aisle}"
+            raise RuntimeError(f"no drivable layout{wanted} in 100 draws from {self.ranges}")
         self.layout = layout
         self._build(layout)
         aisle = int(self.np_random.integers(layout.aisles) if aisle is None else aisle)

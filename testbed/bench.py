@@ -165,6 +165,9 @@ def training_rows(env_id: str, repeats: int, presets=("paper", "cpu", "debug"),
                 model_config, train_config = trainer.preset(name, space)
                 window = 1 if (name == "paper" and mode == "pixels") else steps
                 train_config.steps, train_config.log_every = window * (repeats + 1), window
+                # saves only after the last window: a checkpoint is not a training step
+                train_config.checkpoint_every = train_config.steps
+                train_config.snapshot_every = 0
                 rates: list[float] = []
                 trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}", model_config,
                               train_config, cache_root=pathlib.Path(folder) / "cache",
@@ -187,17 +190,22 @@ def racing_rows(env_id: str, steps: int, repeats: int, cpu: str) -> list[dict]:
         for seed in range(20):
             env.reset(seed=1000 * repeat + seed)
         reset_ms.append((time.perf_counter() - start) / 20 * 1e3)
-    ours = [_rate(env, steps, r) for r in range(repeats)]
+    try:
+        reference = gym.make("CarRacing-v3")
+    except gym.error.DependencyNotInstalled as error:
+        reference, missing = None, str(error).splitlines()[0]
+    ours, theirs = [], []
+    for r in range(repeats):  # interleaved, so that each repeat's ratio saw one machine
+        ours.append(_rate(env, steps, r))
+        if reference is not None:
+            theirs.append(_rate(reference, max(steps // 4, 100), r))
     scene, renderer = _scene(env), str(rendering.gl_info())
     env.close()
     rows = [_row(f"{env_id} reset with a new track", "ms", reset_ms, **scene, renderer=renderer,
                  cpu=cpu)]
-    try:
-        reference = gym.make("CarRacing-v3")
-    except gym.error.DependencyNotInstalled as error:
+    if reference is None:
         return rows + [_missing_row("gymnasium/CarRacing-v3 (not installed)", "steps/s",
-                                    str(error).splitlines()[0], cpu=cpu)]
-    theirs = [_rate(reference, max(steps // 4, 100), r) for r in range(repeats)]
+                                    missing, cpu=cpu)]
     reference.close()
     rows.append(_row("gymnasium/CarRacing-v3 pixels 96x96 (reference)", "steps/s", theirs,
                      renderer="pygame (software)", cpu=cpu))
@@ -289,14 +297,14 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
                              renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
             if torch.cuda.is_available():
-                rows += _gpu_planner_rows(model, pixels, repeats, racing, cpu)
+                rows += _gpu_planner_rows(model, pixels, repeats,
+                                          functools.partial(planner.plan, belief), cpu)
     finally:
         torch.set_num_threads(threads)
     return rows
 
 
-def _gpu_planner_rows(model, pixels, repeats: int, racing_cpu: list[float],
-                      cpu: str) -> list[dict]:
+def _gpu_planner_rows(model, pixels, repeats: int, racing_on_cpu, cpu: str) -> list[dict]:
     """The mountain-car (K=15 D=6) and racing decisions planned on the GPU, and the racing
     decision's CPU/GPU ratio (a plan ends by copying its levels to the CPU, so each
     timed decision has finished on the device)."""
@@ -318,10 +326,13 @@ def _gpu_planner_rows(model, pixels, repeats: int, racing_cpu: list[float],
                      Gaussian(torch.zeros(16), torch.ones(16)),
                      PlannerConfig(horizon=10, depth=2, samples=2, rho=1e-4))
     belief = torch.randn(2, 16)
-    on_gpu = _decision_ms(lambda: racing.plan(belief), repeats, 5)
+    on_cpu, on_gpu = [], []
+    for _ in range(repeats):  # interleaved, so that each repeat's ratio saw one machine
+        on_cpu += _decision_ms(racing_on_cpu, 1, 2)
+        on_gpu += _decision_ms(lambda: racing.plan(belief), 1, 5)
     rows.append(_row("decision, racing K=10 D=2 N=2 P=3, 240 decodes, cuda", "ms", on_gpu,
                      renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu, gpu=gpu))
-    rows.append(_ratio_row("decision, racing, cpu/cuda", racing_cpu, on_gpu,
+    rows.append(_ratio_row("decision, racing, cpu/cuda", on_cpu, on_gpu,
                            renderer="n/a", cpu=cpu, gpu=gpu))
     return rows
 

@@ -884,7 +884,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--memory-resets", type=_count, default=10_000,
                      help="resets (each with a render) for the memory row; 0 skips it")
     sub.add_argument("--dataset-episodes", type=_count, default=60,
-                     help="pixel episodes for the generate rows (1 and 2 workers); 0 skips them")
+                     help="pixel episodes for the generate rows (bare, 1 and 2 workers, each "
+                          "--repeats times); 0 skips them")
     sub.add_argument("--training", action="store_true",
                      help="also time training steps per preset (sequences/s)")
     sub.add_argument("--planner", action="store_true",
@@ -917,7 +918,8 @@ def build_parser() -> argparse.ArgumentParser:
     mode.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
     sub.add_argument("--obs-mode", help="observation mode, e.g. pixels or state")
     sub.add_argument("--env-kwarg", action="append", metavar="KEY=VALUE",
-                     help="extra keyword for gymnasium.make (repeatable)")
+                     help="extra keyword for gymnasium.make, the value read as JSON where it "
+                          "parses (image_size=96, layout='{\"aisles\": [3, 3]}'; repeatable)")
     sub.add_argument("--jpeg", action="store_true",
                      help="store images JPEG-encoded (lossy, quality 75) instead of raw")
     sub.add_argument("--rrd", type=_rrd_path,

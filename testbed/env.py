@@ -39,12 +39,16 @@ def settings(kind, value, name: str):
     if value is None:
         return kind()
     if isinstance(value, dict):
+        fields = [field.name for field in dataclasses.fields(kind)]
+        unknown = sorted(set(value) - set(fields))
+        if unknown:
+            raise ValueError(f"{name}: {kind.__name__} has no {', '.join(map(str, unknown))}; "
+                             f"its fields are {', '.join(fields)}")
         try:
             return kind(**{key: tuple(item) if isinstance(item, list) else item
                            for key, item in value.items()})
-        except TypeError as error:
-            fields = ", ".join(field.name for field in dataclasses.fields(kind))
-            raise ValueError(f"{name}: {error}; {kind.__name__} has {fields}") from error
+        except TypeError as error:  # a field of the wrong type, found by the dataclass's checks
+            raise ValueError(f"{name}: {error}") from error
     if not isinstance(value, kind):
         raise ValueError(f"{name} must be a {kind.__name__} or a dict of its fields, got "
                          f"{type(value).__name__}")

@@ -181,14 +181,33 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
         "clip_grad_norm"] == 5
 
 
-def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up():
-    from testbed import bench
+def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up(monkeypatch):
+    import statistics
 
-    rows = bench.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=2)
+    import torch
+
+    from testbed import bench
+    from training import trainer
+
+    windows, saves = [], []
+    keep_rate, save = bench._keep_rate, torch.save
+
+    def kept(rates, step, metrics, model):
+        windows.append((step, metrics["sequences_per_second"]))
+        keep_rate(rates, step, metrics, model)
+
+    monkeypatch.setattr(bench, "_keep_rate", kept)
+    monkeypatch.setattr(trainer.torch, "save", lambda *a, **k: (saves.append(len(windows)),
+                                                                 save(*a, **k)))
+    # 20 steps: the debug preset on pixels would save at step 10, inside the third window
+    rows = bench.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=5)
     assert [row["name"].split(", preset")[0] for row in rows] == [
         "testbed/MountainCar-v1 train state", "testbed/MountainCar-v1 train pixels"]
-    for row in rows:
-        assert row["repeats"] == 3 and 0 < row["min"] <= row["median"] <= row["max"]
+    assert [step for step, _ in windows] == [5, 10, 15, 20] * 2  # a warm-up and three repeats
+    for row, first in zip(rows, (0, 4), strict=True):
+        timed = [rate for _, rate in windows[first + 1:first + 4]]  # the warm-up left out
+        assert row["repeats"] == 3 and row["median"] == statistics.median(timed)
+    assert set(saves) <= {4, 8}  # checkpoints only after a run's last window, never inside one
 
 
 def test_an_unmeasured_bench_row_is_strict_json_and_shown_as_such():

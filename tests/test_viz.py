@@ -197,3 +197,23 @@ def test_the_blueprint_gives_each_policys_imagined_picture_a_view_of_its_own():
     assert "plan/imagined" not in origins  # one 2D view stacked the pictures on one another
     vector = {str(view.origin) for view in views(blueprint(False, ["left"]).root_container)}
     assert not any(origin.startswith("plan/imagined") for origin in vector)
+
+
+def test_a_geom_whose_material_is_transparent_is_not_logged_and_a_recoloured_one_is_again():
+    import mujoco
+
+    from viz.recording import _log_geometry
+
+    model = mujoco.MjModel.from_xml_string("""<mujoco><asset>
+        <material name="glass" rgba="1 1 1 0"/><material name="red" rgba="1 0 0 1"/></asset>
+        <worldbody><geom name="pane" type="box" size="1 1 1" material="glass"/>
+        <geom name="crate" type="box" size="1 1 1" material="red"/></worldbody></mujoco>""")
+    logged = []
+    stream = types.SimpleNamespace(log=lambda path, *args, **kwargs: logged.append(path))
+    signatures = {}
+    drawn = _log_geometry(stream, model, signatures)
+    assert [path for _, path in drawn] == ["scene/geoms/crate"]  # MuJoCo draws no pane
+    logged.clear()
+    model.mat_rgba[model.geom_matid[1]] = [0, 0, 1, 1]  # the crate's material turns blue
+    _log_geometry(stream, model, signatures)
+    assert "scene/geoms/crate" in logged

@@ -281,7 +281,7 @@ def _geom_colour(model: mujoco.MjModel, geom: int) -> np.ndarray:
 def _geom_signature(model: mujoco.MjModel, geom: int) -> bytes:
     """Everything that decides how a geom is drawn, as bytes to compare between resets."""
     parts = [model.geom_type[geom], model.geom_size[geom], model.geom_pos[geom],
-             model.geom_quat[geom], model.geom_rgba[geom], model.geom_matid[geom],
+             model.geom_quat[geom], _geom_colour(model, geom), model.geom_matid[geom],
              model.geom_group[geom]]
     if model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_MESH:
         mesh = model.geom_dataid[geom]
@@ -324,7 +324,7 @@ def _log_geometry(stream: rr.RecordingStream, model: mujoco.MjModel,
     for geom in range(model.ngeom):
         name = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_GEOM, geom) or f"geom{geom}"
         path = f"scene/geoms/{name.replace('/', '_')}"
-        hidden = model.geom_group[geom] >= 3 or model.geom_rgba[geom, 3] == 0
+        hidden = model.geom_group[geom] >= 3 or _geom_colour(model, geom)[3] == 0  # as drawn
         shape = None if hidden else _geom_shape(model, geom)
         if shape is None:
             if signatures.pop(path, None) is not None:

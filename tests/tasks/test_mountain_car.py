@@ -248,3 +248,12 @@ def test_bad_reset_options_are_refused_before_the_episode_changes(options, messa
     env.step(1)  # the episode goes on
     again, _ = env.reset(seed=0, options={"position": np.float32(-0.5), "velocity": 0})
     np.testing.assert_array_equal(again, first)
+
+
+def test_config_from_a_dict_as_env_kwarg_gives_it():
+    from tasks.mountain_car import MountainCarEnv
+
+    env = MountainCarEnv("state", config={"motor_gear": 0.2})
+    assert env.config.motor_gear == 0.2 and env.config.frame_skip == 20
+    with pytest.raises(ValueError, match="MountainCarConfig has no gear; its fields are motor"):
+        MountainCarEnv("state", config={"gear": 0.2})

@@ -180,7 +180,7 @@ def test_bad_settings_are_refused():
         RacingEnv("state", view_size=0.5)
     with pytest.raises(ValueError, match="car must be a CarConfig or a dict"):
         RacingEnv("state", car="fast")
-    with pytest.raises(ValueError, match="track: .*TrackConfig has"):
+    with pytest.raises(ValueError, match="track: TrackConfig has no radius_of_nothing; its fields"):
         RacingEnv("state", track={"radius_of_nothing": 1.0})
     env = RacingEnv("state", car={"frame_skip": 2})  # as --env-kwarg car='{...}' gives it
     assert env.car_config.frame_skip == 2

@@ -157,13 +157,20 @@ def test_rgbd_gives_depth_in_metres_matching_the_aisle_ahead():
     assert depth[-1].mean() < centre  # the floor in front is nearer
 
 
-def test_layout_ranges_the_scene_cannot_build_and_aisles_a_layout_lacks_are_refused():
+def test_layout_ranges_beyond_the_scene_are_refused_and_an_asked_for_aisle_is_drawn():
     from tasks.warehouse import MAX_ROWS, LayoutRanges
 
     with pytest.raises(ValueError, match=rf"aisles must be .* <= {MAX_ROWS - 1}"):
         LayoutRanges(aisles=(MAX_ROWS, MAX_ROWS))  # one more rack row than the scene holds
     with pytest.raises(ValueError, match="clutter must be"):
         LayoutRanges(clutter=(3, 2))
+    for bad, reason in (({"aisles": 3}, "aisles must be a \\(low, high\\) pair"),
+                        ({"aisle_width": 2.0}, "aisle_width must be a \\(low, high\\) pair"),
+                        ({"aisles": [3, 4, 5]}, "aisles must be a \\(low, high\\) pair"),
+                        ({"modules": [4.5, 5]}, "modules must be whole numbers"),
+                        ({"aisle": [3, 4]}, "LayoutRanges has no aisle; its fields are aisles")):
+        with pytest.raises(ValueError, match=reason):
+            WarehouseEnv("state", layout=bad)
     env = WarehouseEnv("state", layout={"aisles": [3, 3], "modules": [4, 4]})  # JSON's form
     env.reset(seed=0)
     assert env.layout.aisles == 3 and env.ranges.aisles == (3, 3)
@@ -177,8 +184,6 @@ def test_layout_ranges_the_scene_cannot_build_and_aisles_a_layout_lacks_are_refu
         varied.reset(seed=seed)
         counts[seed] = varied.layout.aisles
     fewer = next(seed for seed, count in counts.items() if count < 5)
-    with pytest.raises(ValueError, match=f"this reset's layout has {counts[fewer]} aisles"):
-        varied.reset(seed=fewer, options={"aisle": 4})
-    full = next(seed for seed, count in counts.items() if count == 5)
-    varied.reset(seed=full, options={"aisle": 4})
+    varied.reset(seed=fewer, options={"aisle": 4})  # that seed's first layout lacks aisle 4
+    assert varied.layout.aisles == 5
     assert varied.layout.aisle_of(*varied.physics.pose()[:2])[0] == 4
