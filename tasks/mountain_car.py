@@ -58,10 +58,6 @@ class MountainCarConfig:
     # the car stops with its centre just inside x >= -1.2
 
 
-def default_config() -> MountainCarConfig:
-    return MountainCarConfig()
-
-
 class MountainCarPhysics(Physics):
     """Named accessors on the compiled scene."""
 

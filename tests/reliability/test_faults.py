@@ -72,8 +72,10 @@ def test_truncated_corrupted_and_foreign_checkpoints_are_refused_and_left_alone(
     payload["format_version"] = 999
     foreign = tmp_path / "future.pt"
     torch.save(payload, foreign)
-    with pytest.raises(CheckpointError, match="format 999"):
+    future = foreign.read_bytes()
+    with pytest.raises(CheckpointError, match=r"future\.pt.*format 999|format 999.*future\.pt"):
         load_model(foreign, gym.spaces.Box(-1, 1, (2,)), gym.spaces.Discrete(2))
+    assert foreign.read_bytes() == future
     assert checkpoint.read_bytes() == good
 
 
