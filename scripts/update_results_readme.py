@@ -4,7 +4,7 @@ Run after `testbed experiment sample-efficiency ... --report` has rebuilt `resul
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
 `<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
 counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
-to be evaluated again) count neither as cells nor in the hours. Between the `<!-- not run -->`
+to be run again) count neither as cells nor in the hours. Between the `<!-- not run -->`
 (and `<!-- racing not run -->`) markers of README.md it lists the cells not run yet, and
 between the `<!-- plus family at 10 episodes -->` markers of results/README.md the plus,
 long and select arms at 10 episodes seed by seed.
@@ -23,7 +23,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from testbed.experiment import PROTOCOLS, evaluated_before_resets, seed_ranges
+from testbed.experiment import PROTOCOLS, seed_ranges, superseded
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
@@ -58,10 +58,10 @@ def summary_table() -> str:
     hours = defaultdict(float)
     for cell in current_cells():
         hours[cell["agent"]] += cell["wall_seconds"] / 3600
-    waiting = defaultdict(int)  # (agent, budget) -> cells to be evaluated again
+    waiting = defaultdict(int)  # (agent, budget) -> cells to be run again
     for path in (GRID / "cells").glob("*.json"):
         cell = json.loads(path.read_text())
-        if evaluated_before_resets(cell):
+        if superseded(cell):
             waiting[cell["agent"], cell["budget"]] += 1
     header = "| agent | " + " | ".join(f"{b:,} ep" for b in PROTOCOL.budgets) + " | cell hours |"
     lines = [header, "| --- |" + " ---: |" * (len(PROTOCOL.budgets) + 1)]
@@ -69,7 +69,7 @@ def summary_table() -> str:
         entries = []
         for budget in PROTOCOL.budgets:
             row, again = summary.get((agent, budget)), waiting[agent, budget]
-            later = f"{again} to evaluate again"
+            later = f"{again} to run again"
             if row is None:
                 entries.append(later if again else "not run")
             else:
@@ -115,7 +115,7 @@ def runs_table(grid: Path) -> str:
     groups: dict[tuple, list[tuple[int, float, str]]] = defaultdict(list)
     for path in sorted((grid / "cells").glob("*.json")):
         cell = json.loads(path.read_text())
-        if evaluated_before_resets(cell):
+        if superseded(cell):
             continue
         commit = cell.get("provenance", {}).get("commit")
         code = commit[:7] if commit else "not recorded"
@@ -143,7 +143,7 @@ def protocol_2_cells(grid: Path) -> dict[tuple[str, int, int], dict]:
     """The grid's stored cells that the tables hold, by (agent, budget, seed)."""
     cells = (json.loads(path.read_text()) for path in (grid / "cells").glob("*.json"))
     return {(cell["agent"], cell["budget"], cell["seed"]): cell for cell in cells
-            if not evaluated_before_resets(cell)}
+            if not superseded(cell)}
 
 
 def not_run(grid: Path, protocol=PROTOCOL) -> str:

@@ -734,11 +734,12 @@ def cmd_experiment(args) -> None:
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
         print(experiment.grid_progress(args.task, args.preset, seeds, results))
-        again = experiment.awaiting_evaluation(out)
-        if again:
-            print(f"{experiment.cells(len(again))} left out: evaluated before the agent was "
-                  "reset between episodes (its belief carried over); rerun the experiment's "
-                  "command to evaluate them again, with their kept models where kept")
+        again = experiment.awaiting_rerun(out)
+        for reason in sorted(set(again.values())):
+            names = [name for name, why in again.items() if why == reason]
+            print(f"{experiment.cells(len(names))} left out: {reason}; rerun the experiment's "
+                  "command to run them again (an active-inference cell with its kept model "
+                  "where kept)")
         failed = experiment.unretried_failures(out)
         if failed:
             print(f"{experiment.cells(len(failed))} failed and not retried yet "

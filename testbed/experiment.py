@@ -213,19 +213,32 @@ def _duration(seconds: float) -> str:
     return f"{seconds:.0f} s" if seconds < 90 else f"{seconds / 60:.0f} min"
 
 
+#: how a ``dqn-cnn`` cell explores, stored in it: cells without it (before 2026-12-20) explored
+#: by SB3's own schedule (1 to 0.05 over the first 10% of the timestep limit), because DQN
+#: sets ``exploration_rate`` from its schedule after every callback
+EPISODE_EPSILON = "linear over the budget in episodes, 1 to 0.05"
+
+
 class _EpsilonOverEpisodes:
     """Linear epsilon from 1 to 0.05 over the training length in episodes (SB3's own
-    schedule counts timesteps)."""
+    schedule counts timesteps). It replaces the model's schedule, not its rate: DQN resets
+    ``exploration_rate`` from the schedule after every step's callbacks."""
 
     def __new__(cls, budget: int):
         from stable_baselines3.common.callbacks import BaseCallback
 
         class Callback(BaseCallback):
-            def _on_step(self) -> bool:
-                done = int(np.sum(self.locals["dones"]))
-                self.episodes = getattr(self, "episodes", 0) + done
+            def _on_training_start(self) -> None:
+                self.episodes = 0
+                self.model.exploration_schedule = self.rate
+                self.model.exploration_rate = self.rate(1.0)
+
+            def rate(self, _progress_remaining: float) -> float:
                 fraction = min(self.episodes / max(budget, 1), 1.0)
-                self.model.exploration_rate = 1.0 + fraction * (0.05 - 1.0)
+                return 1.0 + fraction * (0.05 - 1.0)
+
+            def _on_step(self) -> bool:
+                self.episodes += int(np.sum(self.locals["dones"]))
                 return True
 
         return Callback()
@@ -303,6 +316,8 @@ def run_dqn(cell: Cell, protocol: Protocol, say=_silent, device="cpu") -> dict:
     result = _evaluate(env, lambda o: int(model.predict(o, deterministic=True)[0]),
                        protocol.evaluation_episodes, say=say)
     result["train_steps"] = int(model.num_timesteps)
+    if cell.agent == "dqn-cnn":
+        result["exploration"] = EPISODE_EPSILON
     result["training"] = {"curve": episodes.curve, "curve_columns": [
         "episodes", "steps", "success since the last point",
         "mean episode steps since the last point"]}
@@ -600,6 +615,23 @@ def evaluated_before_resets(result: dict) -> bool:
             and result.get("evaluation_protocol", 1) < EVALUATION_PROTOCOL)
 
 
+def explored_by_timesteps(result: dict) -> bool:
+    """A ``dqn-cnn`` cell from before :data:`EPISODE_EPSILON`, whose epsilon fell to 0.05 over
+    SB3's first 10% of timesteps: the tables leave it out and a run trains it again."""
+    return result["agent"] == "dqn-cnn" and result.get("exploration") != EPISODE_EPSILON
+
+
+def superseded(result: dict) -> str | None:
+    """Why a stored cell is left out of the tables and run again, or None: it was evaluated
+    before the agent was reset between episodes, or it explored by SB3's timestep schedule."""
+    if evaluated_before_resets(result):
+        return "evaluated before the agent was reset between episodes (its belief carried over)"
+    if explored_by_timesteps(result):
+        return ("explored by SB3's timestep schedule (epsilon 0.05 after 10% of the step limit), "
+                "not linearly over its episodes")
+    return None
+
+
 def _stored(out: pathlib.Path, cell: Cell) -> dict | None:
     path = _cell_path(out, cell)
     return json.loads(path.read_text()) if path.is_file() else None
@@ -607,7 +639,7 @@ def _stored(out: pathlib.Path, cell: Cell) -> dict | None:
 
 def _is_done(out: pathlib.Path, cell: Cell) -> bool:
     stored = _stored(out, cell)
-    return stored is not None and not evaluated_before_resets(stored)
+    return stored is not None and not superseded(stored)
 
 
 def _is_kept(folder: pathlib.Path) -> bool:
@@ -707,7 +739,8 @@ def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
 def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None) -> dict:
     """Write a cell's result atomically under ``out/cells`` (an active-inference cell's model
     first, under ``out/models``, so that a stored cell always has it); returns it. A cell
-    evaluated again keeps the scores it replaces (``evaluated_before_resets``)."""
+    evaluated again keeps the scores it replaces (``evaluated_before_resets``), a DQN cell
+    trained again those of its timestep schedule (``explored_by_timesteps``)."""
     cell = _cell_of(result)
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
@@ -728,6 +761,11 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
             key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
                                            "horizon_selection", "wall_seconds")
             if key in replaced} | {"commit": replaced.get("provenance", {}).get("commit")}
+    elif replaced and explored_by_timesteps(replaced):
+        result["explored_by_timesteps"] = {
+            key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
+                                           "wall_seconds") if key in replaced
+        } | {"commit": replaced.get("provenance", {}).get("commit")}
     if folder is not None:
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
@@ -913,10 +951,14 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     # cells that only evaluate a kept model
     todo.sort(key=lambda c: (c.budget, _source_folder(out, c, protocol) is None, c.seed, c.agent))
     done = sum(_is_done(out, c) for c in cells_for(task, protocol, seeds))
-    again = sum(_cell_path(out, c).is_file() for c in todo)
+    again = [_stored(out, c) for c in todo if _cell_path(out, c).is_file()]
+    evaluated = sum(map(evaluated_before_resets, again))
+    explored = sum(map(explored_by_timesteps, again))
     progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}"
-             + (f"; {again} of them evaluated again, their agent reset before every episode "
-                f"this time" if again else ""))
+             + (f"; {evaluated} of them evaluated again, their agent reset before every "
+                f"episode this time" if evaluated else "")
+             + (f"; {explored} of them DQN trained again, epsilon falling over its episodes "
+                f"this time" if explored else ""))
     failures = []
     try:
         with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out,
@@ -961,10 +1003,12 @@ def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> st
             f"{len(protocol.budgets)} budgets x {seeds} seeds)")
 
 
-def awaiting_evaluation(out: pathlib.Path) -> list[str]:
-    """The stored cells left out of the tables until a run evaluates them again."""
-    return sorted(p.stem for p in (pathlib.Path(out) / "cells").glob("*.json")
-                  if evaluated_before_resets(json.loads(p.read_text())))
+def awaiting_rerun(out: pathlib.Path) -> dict[str, str]:
+    """The stored cells left out of the tables until a run does them again, with why
+    (:func:`superseded`)."""
+    reasons = {p.stem: superseded(json.loads(p.read_text()))
+               for p in sorted((pathlib.Path(out) / "cells").glob("*.json"))}
+    return {name: reason for name, reason in reasons.items() if reason}
 
 
 def unretried_failures(out: pathlib.Path) -> list[str]:
@@ -976,10 +1020,10 @@ def unretried_failures(out: pathlib.Path) -> list[str]:
 
 def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one), those to
-    be evaluated again left out (:func:`evaluated_before_resets`); returns them."""
+    be run again left out (:func:`superseded`); returns them."""
     with _one_report_at_a_time(out):
         stored = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
-        results = [result for result in stored if not evaluated_before_resets(result)]
+        results = [result for result in stored if not superseded(result)]
         write_tables(results, out)
         write_figure(results, out / "figure.png", task)
     return results
@@ -1117,7 +1161,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     axis.set_title(f"sample efficiency, {task}{subtitle}", fontsize=10)
     if rows:  # beside the axes, not over them: with six arms no corner is free of points
         axis.legend(loc="upper left", bbox_to_anchor=(1.02, 1), fontsize=8, frameon=False)
-    else:  # every cell failed or waits to be evaluated again: say so, not an empty frame
+    else:  # every cell failed or waits to be run again: say so, not an empty frame
         axis.text(0.5, 0.5, "no finished cells yet", transform=axis.transAxes, ha="center",
                   va="center", color="grey")
     figure.tight_layout()

@@ -324,7 +324,7 @@ def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_nor
         training_summary(log)
 
 
-def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path):
+def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path, capsys):
     out = tmp_path / "racing"
     assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
                  "--seeds", "1", "--out", str(out)]) == 0
@@ -336,6 +336,59 @@ def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path):
     manifest = json.loads((out / "experiment.json").read_text())
     assert manifest["env_id"] == "testbed/RacingDiscrete-v0"
     assert (out / "figure.png").stat().st_size > 1000
+    # a DQN cell that explored by SB3's timestep schedule is left out, then trained again
+    dqn = out / "cells" / "dqn-cnn-1ep-seed0.json"
+    old = {key: value for key, value in cells["dqn-cnn-1ep-seed0"].items() if key != "exploration"}
+    dqn.write_text(json.dumps({**old, "success_rate": 0.5}))
+    assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
+                 "--seeds", "1", "--out", str(out), "--report"]) == 0
+    assert "1 cell left out: explored by SB3's timestep schedule" in capsys.readouterr().out
+    assert [row["agent"] for row in json.loads((out / "results.json").read_text())["cells"]] \
+        == ["active-inference"]
+    assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
+                 "--seeds", "1", "--out", str(out), "--agents", "dqn-cnn"]) == 0
+    again = json.loads(dqn.read_text())
+    assert again["exploration"] == cells["dqn-cnn-1ep-seed0"]["exploration"]
+    assert again["explored_by_timesteps"]["success_rate"] == 0.5
+
+
+def test_the_cnn_dqn_explores_linearly_over_its_episodes_not_sb3s_timesteps():
+    """Epsilon in episode e of 4 is 1 - 0.95 e / 4, whatever SB3's own schedule says (DQN
+    sets its rate from the schedule after every step's callbacks)."""
+    import gymnasium as gym
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from testbed.experiment import _EpsilonOverEpisodes
+
+    class TenSteps(gym.Env):
+        observation_space, action_space = gym.spaces.Box(-1, 1, (1,)), gym.spaces.Discrete(2)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            self.steps = 0
+            return np.zeros(1, np.float32), {}
+
+        def step(self, action):
+            self.steps += 1
+            return np.zeros(1, np.float32), 0.0, self.steps == 10, False, {}
+
+    class Rates(BaseCallback):  # the rate each step's action is chosen with
+        def _on_training_start(self):
+            self.seen, self.episodes = [], 0
+
+        def _on_step(self):
+            self.seen.append((self.episodes, self.model.exploration_rate))
+            self.episodes += int(np.sum(self.locals["dones"]))
+            return True
+
+    rates = Rates()
+    model = DQN("MlpPolicy", TenSteps(), learning_starts=1000, seed=0, device="cpu")
+    model.learn(total_timesteps=40, callback=CallbackList([_EpsilonOverEpisodes(4), rates]))
+    by_episode = {}
+    for episode, rate in rates.seen[1:]:  # the first step's rate is set before any episode ends
+        by_episode.setdefault(episode, set()).add(round(rate, 6))
+    assert by_episode == {e: {round(1 - 0.95 * e / 4, 6)} for e in range(4)}
 
 
 def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
