@@ -532,12 +532,14 @@ def provenance() -> dict:
             "machine": f"{platform.machine()}, {os.cpu_count()} cores, {platform.system()}"}
 
 
-def _checkout_state() -> dict:
-    """The source checkout's HEAD and whether its code has uncommitted changes (both None for
-    an installed package)."""
+CHECKOUT = pathlib.Path(__file__).resolve().parent.parent  # where the imported code lives
+
+
+def _checkout_state(source: pathlib.Path = CHECKOUT) -> dict:
+    """The ``source`` checkout's HEAD and whether its code has uncommitted changes (both None
+    for an installed package)."""
     import subprocess
 
-    source = pathlib.Path(__file__).resolve().parent.parent
     try:
         commit = subprocess.run(["git", "-C", str(source), "rev-parse", "HEAD"],
                                 capture_output=True, text=True, check=True).stdout.strip()

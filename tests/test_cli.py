@@ -30,9 +30,14 @@ def test_list_does_not_import_torch_or_mujoco():
 
 
 def test_info_reports_the_gl_renderer(capsys):
+    from testbed import gl, rendering
+
     assert main(["info"]) == 0
     output = capsys.readouterr().out
-    assert "GL renderer:" in output and "MUJOCO_GL=" in output
+    info = rendering.probe_gl_info()
+    assert info.renderer and info.renderer != "unknown"
+    assert f"GL renderer: {info.renderer}" in output
+    assert f"MUJOCO_GL={gl.configure().backend} " in output
 
 
 @pytest.mark.parametrize("suffix", [".gif", ".mp4"])
@@ -60,25 +65,9 @@ def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monk
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("argv", [["render", "testbed/MountainCar-v1", "--out", "x.gif",
-                                   "--steps", "0"],
-                                  ["render", "testbed/MountainCar-v1", "--out", "x.gif",
-                                   "--size", "3x3"],
-                                  ["render", "testbed/MountainCar-v1", "--out", "x.gif",
-                                   "--policy", "greedy"],
-                                  ["run", "testbed/MountainCar-v1", "--model", "r",
-                                   "--explain-at", "5,x"],
-                                  ["run", "testbed/MountainCar-v1", "--model", "r",
-                                   "--explain-at", "-1"],
-                                  ["evaluate-model", "r", "--data", "d", "--horizons", "0,10"],
-                                  ["evaluate-model", "r", "--data", "d", "--horizons", "ten"]])
-def test_argument_types_are_checked_before_any_work(argv, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        main(argv)
-    assert exit_info.value.code == 2
-    assert "error:" in capsys.readouterr().err
-
-
+RENDER = ["render", "testbed/MountainCar-v1", "--out", "x.gif"]
+RUN = ["run", "testbed/MountainCar-v1", "--model", "r"]
+EVALUATE = ["evaluate-model", "r", "--data", "d"]
 TRAIN = ["train", "testbed/MountainCar-v1", "--data", "d", "--out", "r"]
 
 
@@ -93,9 +82,16 @@ TRAIN = ["train", "testbed/MountainCar-v1", "--data", "d", "--out", "r"]
     (["bench", "--memory-resets", "-5"], "argument --memory-resets: expected an integer >= 0"),
     (["bench", "--dataset-episodes", "-1"], "--dataset-episodes: expected an integer >= 0"),
     (["dataset", "render", "d", "--out", "x.gif", "--fps", "0"], "--fps: expected a finite"),
+    (RENDER + ["--steps", "0"], "argument --steps: expected a positive integer, got '0'"),
+    (RENDER + ["--size", "3x3"], "argument --size: size must be N or HxW with 8..4096 pixels"),
+    (RENDER + ["--policy", "greedy"], "argument --policy: invalid choice: 'greedy'"),
+    (RUN + ["--explain-at", "5,x"], "argument --explain-at: expected step numbers >= 0"),
+    (RUN + ["--explain-at", "-1"], "argument --explain-at: expected step numbers >= 0"),
+    (EVALUATE + ["--horizons", "0,10"], "argument --horizons: expected horizons >= 1"),
+    (EVALUATE + ["--horizons", "ten"], "argument --horizons: expected horizons >= 1"),
 ])
-def test_numbers_out_of_range_name_the_flag_and_the_range(argv, message, capsys, tmp_path,
-                                                          monkeypatch):
+def test_arguments_are_checked_before_any_work_naming_the_flag_and_what_it_takes(
+        argv, message, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     with pytest.raises(SystemExit) as exit_info:
         main(argv)
@@ -491,11 +487,23 @@ def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_p
     assert main(["train", "testbed/WarehouseDiscrete-v0", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 0
     script = runpy.run_path("scripts/evaluate_warehouse.py")
-    assert script["main"]([str(run), "--horizons", "2,3", "--episodes", "1", "--steps", "8",
+    episodes, run_episode = [], script["run_episode"]
+
+    def recorded(env, act, seed, **kwargs):  # the layout each agent drove
+        row = run_episode(env, act, seed, **kwargs)
+        layout = env.unwrapped.layout
+        episodes.append((seed, layout.aisles, layout.aisle_y.tolist()))
+        return row
+
+    script["main"].__globals__["run_episode"] = recorded  # run_path returns a copy of them
+    assert script["main"]([str(run), "--horizons", "2,3", "--episodes", "2", "--steps", "8",
                            "--push-at", "4"]) == 0
     rows = json.loads((run / "warehouse-eval.json").read_text())
     assert [row["agent"].split(" H=")[0] for row in rows] == [
         "random", "demonstrator", "active inference", "active inference"]
+    assert len(episodes) == 8 and episodes[0] != episodes[1]  # two layouts...
+    assert episodes == episodes[:2] * 4  # ...the same two for every agent
+    assert rows[1]["collisions"] == 0
     assert all(0 <= row["in_aisle"] <= 1 and row["collisions"] >= 0 for row in rows)
 
 

@@ -40,7 +40,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     assert training["curve"][-1][0] == training["steps"] > 0
     assert training["lowest_loss"] <= training["final_loss"]
     imagined = before["imagined_demonstration"]  # the demonstration imagined open loop
-    assert imagined["steps"] > 0 and imagined["final_mse"] >= 0
+    assert imagined["steps"] > 0 and 0 < imagined["final_mse"] < np.inf
     kept = out / before["model"]  # the cell's model, kept: it acts again without retraining
     assert sorted(p.name for p in kept.iterdir()) == sorted(
         ("checkpoint.pt", "config.json", "metrics.jsonl", "preference.json"))
@@ -675,6 +675,31 @@ def test_a_cell_records_what_produced_it():
     if checkout.returncode == 0:  # run from a git checkout, as CI is
         assert provenance["commit"] == checkout.stdout.strip()
         assert isinstance(provenance["uncommitted_changes"], bool)
+
+
+def test_uncommitted_changes_are_those_of_the_code_not_of_results(tmp_path):
+    import subprocess
+
+    from testbed.experiment import _checkout_state
+
+    def git(*args):
+        subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
+
+    (tmp_path / "testbed").mkdir()
+    (tmp_path / "results").mkdir()
+    (tmp_path / "testbed" / "code.py").write_text("x = 1\n")
+    (tmp_path / "results" / "cell.json").write_text("{}")
+    git("init", "-q")
+    git("add", ".")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "first")
+    clean = _checkout_state(tmp_path)
+    assert len(clean["commit"]) == 40 and clean["uncommitted_changes"] is False
+    (tmp_path / "results" / "cell.json").write_text('{"success_rate": 1}')  # a finished cell
+    (tmp_path / "testbed" / "new.py").write_text("")  # untracked: not what ran
+    assert _checkout_state(tmp_path)["uncommitted_changes"] is False
+    (tmp_path / "testbed" / "code.py").write_text("x = 2\n")
+    assert _checkout_state(tmp_path) == {"commit": clean["commit"], "uncommitted_changes": True}
+    assert _checkout_state(tmp_path / "nowhere") == {"commit": None, "uncommitted_changes": None}
 
 
 def test_a_cell_says_where_the_checkout_stood_when_it_moved_on_after_the_code_was_imported(

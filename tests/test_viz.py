@@ -87,12 +87,22 @@ def test_scene_geometry_is_logged_again_when_a_reset_rewrites_it(tmp_path):
 
 
 def test_scene_clears_geoms_a_reset_hides(tmp_path):
-    rows = _record_scene(tmp_path, "testbed/Warehouse-v0", seeds=[0, 1, 2, 3])
-    # layouts of different sizes hide and show rack modules: some geoms are logged, cleared
-    # and logged again, so their row counts differ from the fixed walls' single shape + pose
-    counts = {path: n for path, n in rows.items() if path.startswith("/scene/geoms/")}
-    assert max(counts.values()) > min(counts.values())
-    assert any(n % 2 == 1 for n in counts.values())  # a Clear row makes the count odd
+    _record_scene(tmp_path, "testbed/Warehouse-v0", seeds=[0, 1, 2, 3])
+    # layouts of different sizes hide and show rack modules and clutter: a geom drawn in one
+    # layout is cleared at the reset of a layout without it, at that episode's first step
+    cleared, shown = {}, {}
+    for chunk in RrdReader(tmp_path / "s.rrd").stream():
+        if not chunk.entity_path.startswith("/scene/geoms/"):
+            continue
+        batch = chunk.to_record_batch()
+        steps = batch.column("step").to_pylist()
+        kind = cleared if "Clear:is_recursive" in batch.schema.names else shown
+        kind.setdefault(chunk.entity_path, []).extend(steps)
+    assert cleared, "no geom was cleared although the layouts differ"
+    assert all(path.startswith(("/scene/geoms/rack", "/scene/geoms/clutter")) for path in cleared)
+    assert any(path.startswith("/scene/geoms/rack") for path in cleared)
+    assert all(step % 3 == 0 for steps in cleared.values() for step in steps)  # at a reset
+    assert all(min(shown[path]) < min(steps) for path, steps in cleared.items())
 
 
 def test_bench_measures_what_recording_costs():

@@ -255,5 +255,6 @@ def test_config_from_a_dict_as_env_kwarg_gives_it():
 
     env = MountainCarEnv("state", config={"motor_gear": 0.2})
     assert env.config.motor_gear == 0.2 and env.config.frame_skip == 20
+    assert env.physics.model.actuator_gear[env.physics.throttle, 0] == pytest.approx(0.2)
     with pytest.raises(ValueError, match="MountainCarConfig has no gear; its fields are motor"):
         MountainCarEnv("state", config={"gear": 0.2})

@@ -98,17 +98,20 @@ def test_camera_follows_the_car_and_road_and_grass_are_where_the_track_says():
         track = env.track
         normal = np.stack([-np.sin(track.heading), np.cos(track.heading)], 1)
         ahead = np.arange(3, 12) * 1  # tiles in front of the car
+        checked = {True: 0, False: 0}
         for points, expect_road in ((track.centre[ahead], True),
                                     (track.centre[ahead] + 3.5 * normal[ahead], False),
                                     (track.centre[ahead] - 3.5 * normal[ahead], False)):
             for point, (r, c) in zip(points, env.pixel_of(points).round().astype(int), strict=True):
                 if not (0 <= r < 96 and 0 <= c < 96) or track.on_road(point) != expect_road:
-                    continue
+                    continue  # off the frame, or a bend brings the road beside the point
                 red, green, blue = frame[r, c].astype(int)
                 if expect_road:
                     assert abs(red - green) < 12 and abs(green - blue) < 12  # grey
                 else:
                     assert green > red + 40 and green > blue + 40  # grass
+                checked[expect_road] += 1
+        assert checked[True] >= 5 and checked[False] >= 5, checked
 
 
 def test_each_tile_pays_once_and_the_lap_completes():
@@ -189,9 +192,13 @@ def test_bad_settings_are_refused():
     env.reset(seed=0)
     big = generate_track(np.random.default_rng(0), TrackConfig(tile_length=0.2))
     assert big.n_tiles > env.car_config.max_tiles
+    centre, pose = env.track.centre.copy(), env.physics.data.qpos.copy()
     with pytest.raises(ValueError, match="has .* tiles; at most"):
         env.reset(seed=1, options={"track": big})
-    env.step(np.array([0.0, 0.5, 0.0], np.float32))  # refused before anything was reset
+    # refused before anything was reset: the same track and car, and the episode goes on
+    np.testing.assert_array_equal(env.track.centre, centre)
+    np.testing.assert_array_equal(env.physics.data.qpos, pose)
+    env.step(np.array([0.0, 0.5, 0.0], np.float32))
     small = RacingEnv("state", track={"tile_length": 0.2})  # more tiles than fit
     with pytest.raises(ValueError, match="the generated track has"):
         small.reset(seed=0)

@@ -91,8 +91,11 @@ def test_push_moves_the_robot_and_the_demonstrator_recovers():
     for _ in range(40):
         _, _, _, _, info = env.step(env.expert_action())
     assert abs(info["aisle_offset"]) < 0.1
+    physics = env.physics
+    before = physics.data.qvel[physics.root_dof:physics.root_dof + 2].copy()
     env.push(velocity=(0.0, 1.0))
-    assert env.physics.planar_velocity()[1] != 0.0
+    np.testing.assert_allclose(physics.data.qvel[physics.root_dof:physics.root_dof + 2] - before,
+                               [0.0, 1.0])
     with pytest.raises(ValueError, match="push takes a finite velocity"):
         env.push(velocity=(np.nan, 0.0))
 

@@ -85,11 +85,9 @@ def test_one_and_two_workers_give_identical_pixel_datasets(tmp_path):
     one, two = _contents(tmp_path / "one"), _contents(tmp_path / "two")
     assert one[0][0].shape[1:] == (16, 16, 3) and one[0][0].dtype == np.uint8
     _assert_same(one, two)
-    assert (
-        "llvmpipe"
-        in json.loads((tmp_path / "one" / "metadata.json").read_text())["testbed"]["renderer"]
-        or True
-    )  # the renderer string is recorded whatever it is
+    renderer = json.loads((tmp_path / "one" / "metadata.json").read_text())["testbed"]["renderer"]
+    assert renderer and renderer == json.loads(
+        (tmp_path / "two" / "metadata.json").read_text())["testbed"]["renderer"]
 
 
 @pytest.mark.parametrize("point", datasets.FAULT_POINTS)
@@ -285,7 +283,9 @@ def test_corrupted_and_truncated_datasets_are_reported(reference, tmp_path, caps
 def test_dataset_info_and_render(reference, tmp_path, capsys):
     assert main(["dataset", "info", str(reference), "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
-    assert summary["episodes"] == 6 and summary["steps"] <= 150 and summary["policy"] == "switching"
+    steps = sum(len(e.actions) for e in minari.MinariDataset(str(reference)).iterate_episodes())
+    assert summary["episodes"] == 6 and summary["steps"] == steps
+    assert summary["policy"] == "switching"
     assert main(["dataset", "render", str(reference), "--out", str(tmp_path / "x.gif")]) == 2
     assert "no image observations" in capsys.readouterr().err
 

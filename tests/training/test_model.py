@@ -360,7 +360,9 @@ def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vec
     image_model = StateSpaceModel(images.observation_space, images.action_space,
                                   preset("debug", images.observation_space)[0])
     frames = next(images.iterate_episodes())
-    assert imagined_episode(image_model, frames.observations, frames.actions)["final_mse"] >= 0
+    pixels = imagined_episode(image_model, frames.observations, frames.actions)
+    assert pixels["steps"] == len(frames.actions)
+    assert 0 < pixels["final_mse"] < np.inf and 0 < pixels["mse"] < np.inf
 
 
 @pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length", "base"), [

@@ -191,6 +191,12 @@ def test_agent_acts_from_observations_alone():
     actions = {agent.act(np.array([x], np.float32)) for x in np.linspace(-1, 1, 5)}
     assert actions <= {0, 1}
     assert agent.last_plan.G.shape == (2,)
+    beliefs = []
+    for x in (-1.0, 1.0):  # the belief, and so the plan, follows what was observed
+        agent.reset()
+        agent.act(np.array([x], np.float32))
+        beliefs.append(agent.last_posterior.mean.clone())
+    assert not torch.allclose(beliefs[0], beliefs[1])
 
 
 def test_batched_tree_agrees_with_the_branch_by_branch_reference():
