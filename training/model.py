@@ -44,7 +44,9 @@ class ModelConfig:
     # channels of the decoder's 8x8 base (its first linear layer's output); 0: the first
     # convolution's. Table A1: 16 for car racing, 128 for the warehouse robot
     decoder_base_channels: int = 0
-    encoder_hidden: int = 128  # table A1's linear layer after the concat
+    # table A1's linear layer after the concat, for car racing; 0: none, the head reads the
+    # concat (table A1's warehouse robot)
+    encoder_hidden: int = 128
     learn_pixel_std: bool = False
     # > 0: the transition is an LSTM cell of this many units (the paper's warehouse model).
     # Its memory (h, c) rides in the state vector after the stochastic part, deterministic,
@@ -228,12 +230,14 @@ class StateSpaceModel(nn.Module):
         size = self.state_dim  # what the posterior and likelihood read
         if self.is_image:
             self.encoder = ConvEncoder(config.encoder_channels, config.image_size)
+            concat = self.encoder.features + size + self.action_size
+            if config.encoder_hidden < 0:
+                raise ValueError(f"encoder_hidden must be >= 0, got {config.encoder_hidden}")
             self.posterior_net = nn.Sequential(
-                nn.Linear(self.encoder.features + size + self.action_size, config.encoder_hidden),
-                nn.LeakyReLU(),
-            )
-            self.posterior_head = GaussianHead(config.encoder_hidden, config.state_size,
-                                               config.min_std)
+                nn.Linear(concat, config.encoder_hidden), nn.LeakyReLU(),
+            ) if config.encoder_hidden else nn.Identity()
+            self.posterior_head = GaussianHead(config.encoder_hidden or concat,
+                                               config.state_size, config.min_std)
             self.decoder = ConvDecoder(size, config.decoder_channels, config.image_size,
                                        config.decoder_base_channels)
             self.pixel_log_std = nn.Parameter(

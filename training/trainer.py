@@ -101,7 +101,7 @@ def preset(name: str, observation_space: gym.Space,
         if image and env_id is not None and "Warehouse" in env_id:
             return (
                 ModelConfig(state_size=128, hidden_size=400, hidden_layers=0,
-                            recurrent_size=400),
+                            recurrent_size=400, encoder_hidden=0),
                 TrainConfig(batch_size=128, sequence_length=10),
             )
         if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15

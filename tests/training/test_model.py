@@ -365,13 +365,14 @@ def test_an_imagined_episode_is_closer_to_it_after_training_and_reproducible(vec
     assert 0 < pixels["final_mse"] < np.inf and 0 < pixels["mse"] < np.inf
 
 
-@pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length", "base"), [
-    ("testbed/WarehouseDiscrete-v0", 128, 400, 128, 10, 128),  # ARCHITECTURE.md, table A1
-    ("testbed/RacingDiscrete-v0", 16, 0, 32, 15, 16),
-    (None, 16, 0, 32, 15, 16),  # pixels of no named task: car racing's model
+@pytest.mark.parametrize(("env_id", "state_size", "recurrent", "batch", "length", "base",
+                          "posterior_layers"), [
+    ("testbed/WarehouseDiscrete-v0", 128, 400, 128, 10, 128, 1),  # ARCHITECTURE.md, table A1
+    ("testbed/RacingDiscrete-v0", 16, 0, 32, 15, 16, 2),
+    (None, 16, 0, 32, 15, 16, 2),  # pixels of no named task: car racing's model
 ])
 def test_the_paper_preset_of_pixels_follows_the_task(env_id, state_size, recurrent, batch,
-                                                     length, base):
+                                                     length, base, posterior_layers):
     space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
     model_config, train_config = preset("paper", space, env_id)
     assert (model_config.state_size, model_config.recurrent_size) == (state_size, recurrent)
@@ -379,6 +380,12 @@ def test_the_paper_preset_of_pixels_follows_the_task(env_id, state_size, recurre
     model = StateSpaceModel(space, gym.spaces.Discrete(3), model_config)
     assert model.state_dim == state_size + 2 * recurrent
     assert model.decoder.linear.out_features == base * 8 * 8  # table A1's likelihood linear
+    # after the encoder and the concat: car racing's Linear 128 then Linear 2 x 16, the
+    # warehouse robot's Linear 2 x 128 alone
+    linears = [m for m in (*model.posterior_net.modules(), model.posterior_head.linear)
+               if isinstance(m, torch.nn.Linear)]
+    assert len(linears) == posterior_layers
+    assert linears[-1].out_features == 2 * state_size
     images = model.decode(torch.zeros(2, model.state_dim)).mean
     assert images.shape[-3:] in ((3, 64, 64), (64, 64, 3))
 
