@@ -758,16 +758,12 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     elif _is_kept(_model_folder(out, cell)):  # its own kept model, evaluated again
         folder = _model_folder(out, cell)
     replaced = _stored(out, cell)
-    if replaced and evaluated_before_resets(replaced):
-        result["evaluated_before_resets"] = {
-            key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
-                                           "horizon_selection", "wall_seconds")
-            if key in replaced} | {"commit": replaced.get("provenance", {}).get("commit")}
-    elif replaced and explored_by_timesteps(replaced):
-        result["explored_by_timesteps"] = {
-            key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
-                                           "wall_seconds") if key in replaced
-        } | {"commit": replaced.get("provenance", {}).get("commit")}
+    for why in (evaluated_before_resets, explored_by_timesteps):
+        if replaced and why(replaced):  # the superseded scores, under the reason's name
+            result[why.__name__] = {
+                key: replaced[key] for key in ("success_rate", "mean_return", "mean_steps",
+                                               "horizon_selection", "wall_seconds")
+                if key in replaced} | {"commit": replaced.get("provenance", {}).get("commit")}
     if folder is not None:
         result["model"] = str(folder.relative_to(out))
         if protocol is not None:
