@@ -952,11 +952,13 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     again = [_stored(out, c) for c in todo if _cell_path(out, c).is_file()]
     evaluated = sum(map(evaluated_before_resets, again))
     explored = sum(map(explored_by_timesteps, again))
-    progress(f"{cells(len(todo))} to run, {done} already done in {out / 'cells'}"
-             + (f"; {evaluated} of them evaluated again, their agent reset before every "
-                f"episode this time" if evaluated else "")
-             + (f"; {explored} of them DQN trained again, epsilon falling over its episodes "
-                f"this time" if explored else ""))
+    again_reasons = ([f"{evaluated} evaluated again, their agent reset before every episode "
+                      f"this time"] if evaluated else []) \
+        + ([f"{explored} DQN trained again, epsilon falling over its episodes this time"]
+           if explored else [])
+    progress(f"{cells(len(todo))} to run"
+             + (f" ({'; '.join(again_reasons)})" if again_reasons else "")
+             + f", {done} already done in {out / 'cells'}")
     failures = []
     try:
         with _sigterm_unwinds(), _results(todo, protocol, workers, ray_address, out,

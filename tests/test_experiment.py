@@ -294,7 +294,8 @@ def test_cells_evaluated_before_resets_are_left_out_then_evaluated_again_with_th
     monkeypatch.setattr(trainer, "train", lambda *a, **k: trained.append(a) or train(*a, **k))
     assert main([*base, *arms]) == 0
     printed = capsys.readouterr().out
-    assert "2 cells to run, 2 already done" in printed and "2 of them evaluated again" in printed
+    assert "2 cells to run (2 evaluated again, their agent reset before every episode this " \
+        "time), 2 already done" in printed
     assert trained == []  # both plan with the models they planned with before
     for name in ("active-inference", "active-inference-plus-select"):
         again = json.loads(cells[name].read_text())
@@ -347,6 +348,8 @@ def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path, capsys):
         == ["active-inference"]
     assert main(["experiment", "sample-efficiency", "--task", "racing", "--preset", "smoke",
                  "--seeds", "1", "--out", str(out), "--agents", "dqn-cnn"]) == 0
+    assert "1 cell to run (1 DQN trained again, epsilon falling over its episodes this time), " \
+        "1 already done" in capsys.readouterr().out
     again = json.loads(dqn.read_text())
     assert again["exploration"] == cells["dqn-cnn-1ep-seed0"]["exploration"]
     assert again["explored_by_timesteps"]["success_rate"] == 0.5
