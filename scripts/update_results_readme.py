@@ -9,13 +9,15 @@ to be run again) count neither as cells nor in the hours. Between the `<!-- not 
 between the `<!-- plus family at 10 episodes -->` markers of results/README.md the plus,
 long and select arms at 10 episodes seed by seed.
 Between the `<!-- runs -->` markers of results/README.md it writes, for each grid (mountain
-car and racing), how every stored cell was produced: grouped by arm, budget, the commit of
-the code that ran it and where its model and evaluation came from, with the seeds, minutes a
+car and racing), how every stored cell was produced: grouped by arm, budget, the code that
+ran it (the last commit that changed the code, marked where the checkout had uncommitted
+changes) and where its model and evaluation came from, with the seeds, minutes a
 cell and the day the cell was committed (from git: commit new cells before running this, or
 they read "not committed"). The prose around them (what each new cell showed) is still
 written by hand.
 """
 
+import functools
 import json
 import re
 import subprocess
@@ -23,7 +25,7 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from testbed.experiment import PROTOCOLS, seed_ranges, superseded
+from testbed.experiment import PROTOCOLS, SOURCE_FOLDERS, seed_ranges, superseded
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
@@ -92,6 +94,26 @@ def committed_on(path: Path) -> str:
     return git("log", "-1", "--format=%cs").stdout.strip() or "not committed"
 
 
+@functools.cache
+def last_code_change(commit: str, repo: Path) -> str:
+    """The last commit up to ``commit`` that changed the code a cell runs (results commits
+    change none), or ``commit`` itself where git does not know it."""
+    found = subprocess.run(["git", "log", "-1", "--format=%H", commit, "--",
+                            *(f":(top){folder}" for folder in SOURCE_FOLDERS)],
+                           cwd=repo, capture_output=True, text=True)
+    return (found.stdout.strip() if found.returncode == 0 else "") or commit
+
+
+def code_version(provenance: dict, repo: Path) -> str:
+    """The code a cell ran, as a short commit: cells started between two code changes share
+    one, however many results commits came between."""
+    commit = provenance.get("commit")
+    if not commit:
+        return "not recorded"
+    code = last_code_change(commit, repo)[:7]
+    return code + (" + uncommitted changes" if provenance.get("uncommitted_changes") else "")
+
+
 def arm_of(cell_name: str) -> str:
     """``active-inference-plus-long-100ep-seed3`` -> ``active-inference-plus-long``."""
     return re.sub(r"-\d+ep-seed\d+$", "", cell_name)
@@ -117,8 +139,7 @@ def runs_table(grid: Path) -> str:
         cell = json.loads(path.read_text())
         if superseded(cell):
             continue
-        commit = cell.get("provenance", {}).get("commit")
-        code = commit[:7] if commit else "not recorded"
+        code = code_version(cell.get("provenance", {}), grid)
         order = PROTOCOL.agents.index(cell["agent"]) if cell["agent"] in PROTOCOL.agents else 0
         key = (order, cell["budget"], cell["agent"], code, *how_produced(cell))
         groups[key].append((cell["seed"], cell["wall_seconds"] / 60, committed_on(path)))

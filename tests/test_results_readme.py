@@ -2,6 +2,7 @@
 
 import json
 import runpy
+import subprocess
 
 script = runpy.run_path("scripts/update_results_readme.py")
 
@@ -47,6 +48,39 @@ def test_an_arms_rows_follow_their_seeds_not_their_commits(tmp_path):
     rows = script["runs_table"](tmp_path).splitlines()[2:]
     assert [row.split(" | ")[2:4] for row in rows] == [
         ["0", "ffff000"], ["1", "0000fff"], ["2", "8888888"]]
+
+
+def test_cells_between_two_code_changes_share_a_row_and_uncommitted_code_is_marked(tmp_path):
+    def git(*args):
+        return subprocess.run(["git", "-C", str(tmp_path), "-c", "user.name=t",
+                               "-c", "user.email=t@t", *args], check=True,
+                              capture_output=True, text=True).stdout.strip()
+
+    (tmp_path / "testbed").mkdir()
+    (tmp_path / "testbed" / "code.py").write_text("x = 1\n")
+    git("init", "-q")
+    git("add", ".")
+    git("commit", "-q", "-m", "code")
+    code = git("rev-parse", "HEAD")
+    grid = tmp_path / "results" / "grid"  # below the checkout's top, as the real grids are
+    cells = grid / "cells"
+    cells.mkdir(parents=True)
+
+    def store(seed, commit, uncommitted=False):
+        cell = {"task": "mountain-car", "agent": "dqn-state", "budget": 100, "seed": seed,
+                "wall_seconds": 60, "evaluation_protocol": 2,
+                "provenance": {"commit": commit, "uncommitted_changes": uncommitted}}
+        (cells / f"dqn-state-100ep-seed{seed}.json").write_text(json.dumps(cell))
+        git("add", ".")
+        git("commit", "-q", "-m", f"results: seed {seed}")
+        return git("rev-parse", "HEAD")
+
+    after_results = store(0, code)
+    store(1, after_results)  # ran after a results commit: the same code
+    store(2, after_results, uncommitted=True)
+    rows = script["runs_table"](grid).splitlines()[2:]
+    assert [row.split(" | ")[2:4] for row in rows] == [
+        ["0 to 1", code[:7]], ["2", f"{code[:7]} + uncommitted changes"]]
 
 
 def test_not_run_lists_each_budgets_missing_seeds_and_counts_protocol_1_cells_as_missing(tmp_path):
