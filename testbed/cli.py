@@ -715,7 +715,17 @@ def cmd_experiment(args) -> None:
     from testbed import experiment
 
     out = pathlib.Path(args.out)
-    seeds = args.seeds or experiment.stored_seeds(out) or 10
+    try:
+        _experiment(args, out, args.seeds or experiment.stored_seeds(out) or 10)
+    except ValueError as error:  # bad arguments, or a damaged file in the folder
+        raise CommandError(str(error)) from error
+
+
+def _experiment(args, out: pathlib.Path, seeds: int) -> None:
+    """``--report``: rebuild and print the tables; else run the missing cells and print the
+    summary."""
+    from testbed import experiment
+
     if args.report:
         chosen = [flag for flag, value in (("--agents", args.agents), ("--budgets", args.budgets),
                                            ("--only-seeds", args.only_seeds),
@@ -727,10 +737,7 @@ def cmd_experiment(args) -> None:
         if not (out / "cells").is_dir():
             raise CommandError(f"{out} holds no experiment (no cells folder); run it first "
                                f"without --report")
-        try:
-            experiment.check_folder(out, args.task, args.preset)
-        except ValueError as error:
-            raise CommandError(str(error)) from error
+        experiment.check_folder(out, args.task, args.preset)
         results = experiment.report(out, args.task)
         print(experiment.markdown_table(results))
         print(experiment.grid_progress(args.task, args.preset, seeds, results))
@@ -755,7 +762,7 @@ def cmd_experiment(args) -> None:
                        budgets=args.budgets, only_seeds=args.only_seeds,
                        progress=lambda line: print(line, flush=True),  # a log shows each cell
                        phases=not args.quiet, device=args.device)
-    except (ValueError, experiment.CellsFailed) as error:
+    except experiment.CellsFailed as error:
         raise CommandError(str(error)) from error
     print(f"wrote {out / 'results.csv'}, {out / 'results.json'} and {out / 'figure.png'}")
     rows = experiment.summarise(json.loads((out / "results.json").read_text())["cells"])

@@ -634,9 +634,24 @@ def superseded(result: dict) -> str | None:
     return None
 
 
+def read_stored(path: pathlib.Path) -> dict:
+    """A stored cell or manifest. One that is not a JSON object was damaged after it was
+    written (writes are atomic): refused, named, with what to do, before any cell runs."""
+    try:
+        stored = json.loads(pathlib.Path(path).read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as error:
+        stored = error
+    if not isinstance(stored, dict):
+        problem = stored if isinstance(stored, Exception) else f"a JSON {type(stored).__name__}"
+        raise ValueError(f"{path} is damaged ({problem}), not a JSON object as the experiment "
+                         "wrote it; restore it (git checkout, a backup) or delete it so that "
+                         "the next run computes it again")
+    return stored
+
+
 def _stored(out: pathlib.Path, cell: Cell) -> dict | None:
     path = _cell_path(out, cell)
-    return json.loads(path.read_text()) if path.is_file() else None
+    return read_stored(path) if path.is_file() else None
 
 
 def _is_done(out: pathlib.Path, cell: Cell) -> bool:
@@ -884,7 +899,7 @@ def stored_seeds(out) -> int | None:
     manifest_path = pathlib.Path(out) / "experiment.json"
     if not manifest_path.is_file():
         return None
-    seeds = json.loads(manifest_path.read_text()).get("seeds")
+    seeds = read_stored(manifest_path).get("seeds")
     return seeds if isinstance(seeds, int) and seeds > 0 else None
 
 
@@ -894,7 +909,7 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
     manifest_path = pathlib.Path(out) / "experiment.json"
     if not manifest_path.is_file():
         return
-    previous = json.loads(manifest_path.read_text())
+    previous = read_stored(manifest_path)
     expected = {"task": task, "env_id": TASKS[task], "preset": preset}
     if {k: previous.get(k) for k in expected} != expected:
         raise ValueError(f"{out} holds a {previous.get('task')} {previous.get('preset')} "
@@ -935,6 +950,8 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
     check_folder(out, task, preset)
+    for path in sorted((out / "cells").glob("*.json")):
+        read_stored(path)  # a damaged cell stops the run now, not at the first report
     # a run of fewer seeds is part of the grid: the folder keeps the largest it has held
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset,
                 "seeds": max(seeds, stored_seeds(out) or 0),
@@ -1006,7 +1023,7 @@ def grid_progress(task: str, preset: str, seeds: int, results: list[dict]) -> st
 def awaiting_rerun(out: pathlib.Path) -> dict[str, str]:
     """The stored cells left out of the tables until a run does them again, with why
     (:func:`superseded`)."""
-    reasons = {p.stem: superseded(json.loads(p.read_text()))
+    reasons = {p.stem: superseded(read_stored(p))
                for p in sorted((pathlib.Path(out) / "cells").glob("*.json"))}
     return {name: reason for name, reason in reasons.items() if reason}
 
@@ -1022,7 +1039,7 @@ def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one), those to
     be run again left out (:func:`superseded`); returns them."""
     with _one_report_at_a_time(out):
-        stored = [json.loads(p.read_text()) for p in sorted((out / "cells").glob("*.json"))]
+        stored = [read_stored(p) for p in sorted((out / "cells").glob("*.json"))]
         results = [result for result in stored if not superseded(result)]
         write_tables(results, out)
         write_figure(results, out / "figure.png", task)

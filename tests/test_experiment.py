@@ -10,12 +10,30 @@ import subprocess
 import sys
 import threading
 
+import gymnasium as gym
 import imageio.v3 as iio
 import numpy as np
 import pytest
 import torch
 
 from testbed.cli import main
+
+
+class EndsAfter(gym.Env):
+    """Episodes of ``length`` steps that terminate with ``info``; a one-number observation."""
+    observation_space, action_space = gym.spaces.Box(-1, 1, (1,)), gym.spaces.Discrete(2)
+
+    def __init__(self, length: int, info: dict | None = None):
+        self.length, self.info, self.steps = length, info or {}, 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.steps = 0
+        return np.zeros(1, np.float32), {}
+
+    def step(self, action):
+        self.steps += 1
+        return np.zeros(1, np.float32), 0.0, self.steps == self.length, False, dict(self.info)
 
 
 def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path, capsys):
@@ -223,8 +241,6 @@ def test_arms_sharing_models_must_train_alike():
 
 
 def test_an_evaluation_fingerprints_every_action_it_took():
-    import gymnasium as gym
-
     from testbed.experiment import _evaluate
 
     def evaluated(act):
@@ -240,8 +256,6 @@ def test_an_evaluation_fingerprints_every_action_it_took():
 
 
 def test_an_evaluation_resets_the_agent_before_every_episode():
-    import gymnasium as gym
-
     from testbed.experiment import _evaluate
 
     calls = []
@@ -358,23 +372,10 @@ def test_the_racing_smoke_experiment_runs_both_arms_on_pixels(tmp_path, capsys):
 def test_the_cnn_dqn_explores_linearly_over_its_episodes_not_sb3s_timesteps():
     """Epsilon in episode e of 4 is 1 - 0.95 e / 4, whatever SB3's own schedule says (DQN
     sets its rate from the schedule after every step's callbacks)."""
-    import gymnasium as gym
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
     from testbed.experiment import _EpsilonOverEpisodes
-
-    class TenSteps(gym.Env):
-        observation_space, action_space = gym.spaces.Box(-1, 1, (1,)), gym.spaces.Discrete(2)
-
-        def reset(self, *, seed=None, options=None):
-            super().reset(seed=seed)
-            self.steps = 0
-            return np.zeros(1, np.float32), {}
-
-        def step(self, action):
-            self.steps += 1
-            return np.zeros(1, np.float32), 0.0, self.steps == 10, False, {}
 
     class Rates(BaseCallback):  # the rate each step's action is chosen with
         def _on_training_start(self):
@@ -386,7 +387,7 @@ def test_the_cnn_dqn_explores_linearly_over_its_episodes_not_sb3s_timesteps():
             return True
 
     rates = Rates()
-    model = DQN("MlpPolicy", TenSteps(), learning_starts=1000, seed=0, device="cpu")
+    model = DQN("MlpPolicy", EndsAfter(10), learning_starts=1000, seed=0, device="cpu")
     model.learn(total_timesteps=40, callback=CallbackList([_EpsilonOverEpisodes(4), rates]))
     by_episode = {}
     for episode, rate in rates.seen[1:]:  # the first step's rate is set before any episode ends
@@ -935,3 +936,132 @@ def test_a_report_waits_for_one_that_another_run_is_writing(tmp_path):
         os.close(other_run)
     reporting.join(60)
     assert not reporting.is_alive() and "dqn-state" in (tmp_path / "results.csv").read_text()
+
+
+def test_a_damaged_cell_or_manifest_is_named_and_refused_before_anything_runs(tmp_path, capsys):
+    out = tmp_path / "se"
+    base = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "1", "--out", str(out)]
+    run = [*base, "--agents", "dqn-state", "--budgets", "1", "--device", "cpu"]
+    assert main(run) == 0
+    cell = out / "cells" / "dqn-state-1ep-seed0.json"
+    whole = cell.read_text()
+    cell.write_text(whole[: len(whole) // 2])  # as a disk fault or a bad merge would leave it
+    damaged = cell.read_text()
+    capsys.readouterr()
+    for argv in ([*base, "--agents", "dqn-state", "--budgets", "2"], [*base, "--report"]):
+        assert main(argv) == 2
+        error = capsys.readouterr().err
+        assert f"{cell} is damaged" in error and "delete it so that the next run" in error
+        assert cell.read_text() == damaged  # not overwritten
+        assert not (out / "cells" / "dqn-state-2ep-seed0.json").exists()  # nothing ran
+    cell.write_text(whole)
+    manifest = out / "experiment.json"
+    manifest.write_text("[]")
+    assert main([*base, "--report"]) == 2
+    assert f"{manifest} is damaged (a JSON list)" in capsys.readouterr().err
+    assert main(run[:6] + run[8:]) == 2  # no --seeds: the manifest is read for its seed count
+    assert manifest.read_text() == "[]"
+
+
+def test_the_summary_is_the_mean_and_population_spread_over_seeds(tmp_path):
+    from testbed.experiment import report
+
+    (tmp_path / "cells").mkdir()
+    for seed, (rate, total) in enumerate([(0.0, -200.0), (0.5, -150.0), (1.0, -100.0)]):
+        cell = {"task": "mountain-car", "agent": "dqn-state", "budget": 10, "seed": seed,
+                "success_rate": rate, "mean_return": total, "mean_steps": 150.0}
+        (tmp_path / "cells" / f"dqn-state-10ep-seed{seed}.json").write_text(json.dumps(cell))
+    report(tmp_path, "mountain-car")
+    [row] = json.loads((tmp_path / "results.json").read_text())["summary"]
+    spread = np.std([0.0, 0.5, 1.0])  # over the seeds run, not an estimate of a wider population
+    assert row == {"agent": "dqn-state", "budget": 10, "seeds": 3, "success_mean": 0.5,
+                   "success_std": pytest.approx(spread), "return_mean": -150.0,
+                   "return_std": pytest.approx(100 * spread)}
+    [written] = csv.DictReader(open(tmp_path / "results.csv"))
+    assert float(written["success_std"]) == pytest.approx(spread)
+    assert float(written["return_mean"]) == -150.0
+    assert "| dqn-state | 10 | 0 to 2 | 0.00 0.50 1.00 | 0.500 | -150.0 |" in (
+        tmp_path / "results.md").read_text()
+
+
+def test_an_episode_succeeds_by_its_info_else_by_terminating():
+    from testbed.experiment import _evaluate
+
+    def success(info, limit=None):
+        env = EndsAfter(3, info)
+        env = gym.wrappers.TimeLimit(env, limit) if limit else env
+        return _evaluate(env, lambda _: 0, episodes=2)["success_rate"]
+
+    assert success({"success": False}) == 0.0  # racing's crash off the playfield terminates
+    assert success({"success": True}) == 1.0
+    assert success({}) == 1.0  # mountain car's flag: terminated is the goal
+    assert success({}, limit=2) == 0.0  # timed out first
+    assert success({"success": True}, limit=2) == 1.0  # info decides, as it says
+
+
+@pytest.mark.parametrize("failing_write", [1, 5])  # a model file, or the cell's JSON itself
+def test_a_cell_interrupted_while_stored_leaves_the_stored_one_as_it_was(tmp_path, monkeypatch,
+                                                                         failing_write):
+    import base64
+
+    from testbed import atomic
+    from testbed.experiment import KEPT_MODEL_FILES, store_cell
+
+    (tmp_path / "cells").mkdir()
+    path = tmp_path / "cells" / "active-inference-10ep-seed0.json"
+    result = {"task": "mountain-car", "agent": "active-inference", "budget": 10, "seed": 0,
+              "success_rate": 0.0, "mean_return": -200.0, "mean_steps": 200.0,
+              "evaluation_protocol": 2}
+    before = json.dumps(result)
+    path.write_text(before)
+    result |= {"success_rate": 1.0, "model_files": {
+        name: base64.b64encode(name.encode()).decode() for name in KEPT_MODEL_FILES}}
+    publish, writes = atomic.publish, []
+
+    def fails_on_one_write(temporary, target):
+        writes.append(pathlib.Path(target).name)
+        if len(writes) == failing_write:
+            raise OSError("disk full")
+        publish(temporary, target)
+
+    monkeypatch.setattr(atomic, "publish", fails_on_one_write)
+    with pytest.raises(OSError, match="disk full"):
+        store_cell(result, tmp_path)
+    assert writes[-1] == (KEPT_MODEL_FILES[0] if failing_write == 1 else path.name)
+    assert path.read_text() == before
+    assert [p.name for p in (tmp_path / "cells").iterdir()] == [path.name]  # no temporary left
+
+
+def test_a_pool_worker_killed_mid_cell_fails_its_cells_and_a_rerun_does_only_those(
+        tmp_path, monkeypatch, capsys):
+    import signal
+
+    from testbed import experiment
+
+    run_dqn = experiment.run_dqn
+
+    def killed_on_seed_0(cell, protocol, say=experiment._silent, device="cpu"):
+        if cell.seed == 0:
+            os.kill(os.getpid(), signal.SIGKILL)  # as the OOM killer would
+        return run_dqn(cell, protocol, say, device)
+
+    monkeypatch.setattr(experiment, "run_dqn", killed_on_seed_0)
+    out = tmp_path / "se"
+    argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+            "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out),
+            "--device", "cpu", "--workers", "2"]  # forked workers: patched too
+    assert main(argv) == 2
+    assert "dqn-state-1ep-seed0" in capsys.readouterr().err
+    failure = out / "failures" / "dqn-state-1ep-seed0.txt"
+    assert "BrokenProcessPool" in failure.read_text()
+    names = ("dqn-state-1ep-seed0", "dqn-state-1ep-seed1")
+    stored = {name for name in names if (out / "cells" / f"{name}.json").is_file()}
+    failed = {name for name in names if (out / "failures" / f"{name}.txt").is_file()}
+    assert "dqn-state-1ep-seed0" not in stored and stored | failed == set(names)
+    monkeypatch.setattr(experiment, "run_dqn", run_dqn)
+    assert main(argv) == 0
+    assert f"{experiment.cells(len(failed))} to run, {len(stored)} already done" in (
+        capsys.readouterr().out)
+    assert not list((out / "failures").glob("*.txt"))
+    assert all((out / "cells" / f"{name}.json").is_file() for name in names)
