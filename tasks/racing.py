@@ -1,7 +1,7 @@
 """Top-down racing on a random closed track: the MuJoCo counterpart of Gymnasium's CarRacing.
 
 The car is a real vehicle (free chassis, four wheels on contacts, front-wheel
-steering, rear-wheel drive, brakes as wheel damping). The road is drawn as three
+steering, rear-wheel drive, brakes as wheel damping). The road is drawn as four
 meshes whose vertices are rewritten at every reset; the reward and the on-road
 test read the track's numpy arrays (:mod:`tasks.tracks`), never the pixels.
 Reward and episode follow CarRacing-v3: +1000/N for each newly visited tile,
