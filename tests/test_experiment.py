@@ -1065,3 +1065,40 @@ def test_a_pool_worker_killed_mid_cell_fails_its_cells_and_a_rerun_does_only_tho
         capsys.readouterr().out)
     assert not list((out / "failures").glob("*.txt"))
     assert all((out / "cells" / f"{name}.json").is_file() for name in names)
+
+
+def test_ray_asked_for_where_it_is_not_installed_is_refused_before_any_cell(
+        tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # ``import ray`` raises ImportError
+    out = tmp_path / "se"
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
+                 "--seeds", "1", "--agents", "dqn-state", "--budgets", "1", "--ray",
+                 "--out", str(out)]) == 2
+    assert "--ray needs Ray: pip install" in capsys.readouterr().err
+    assert not list((out / "cells").glob("*"))
+
+
+def test_the_racing_figure_plots_mean_returns_and_mountain_car_success(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    drawn = []
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        axis = figure.axes[0]
+        drawn.append((axis.get_ylabel(), axis.get_ylim(),
+                      sorted(float(y) for line in axis.lines for y in line.get_ydata())))
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    cells = [{"agent": "dqn-cnn", "budget": 10, "seed": seed, "success_rate": 0.0,
+              "mean_return": value} for seed, value in enumerate([-150.0, 50.0])]
+    write_figure(cells, tmp_path / "racing.png", "racing")
+    write_figure(cells, tmp_path / "mountain-car.png", "mountain-car")
+    (return_label, return_range, returns), (success_label, success_range, rates) = drawn
+    assert return_label == "mean return" and -50.0 in returns  # the mean over the two seeds
+    assert return_range[0] <= -150 and return_range[1] >= 50  # the spread over seeds shows
+    assert success_label == "success rate" and rates == [0.0] * len(rates)
+    assert success_range == (-0.05, 1.05)
