@@ -52,7 +52,10 @@ def run_episode(env, act, seed: int, steps: int, push_at: int, push_yaw: float) 
 
 
 def summarise(name: str, rows: list[dict]) -> dict:
-    return {"agent": name, **{key: _mean([row[key] for row in rows]) for key in rows[0]}}
+    """Means over episodes; null (strict JSON) where no episode had a step to average."""
+    means = {key: _mean([row[key] for row in rows]) for key in rows[0]}
+    return {"agent": name, **{key: None if np.isnan(value) else value
+                              for key, value in means.items()}}
 
 
 def main(argv=None) -> int:
@@ -94,9 +97,9 @@ def main(argv=None) -> int:
         results.append(summarise(f"active inference H={horizon} D=1 N={args.samples} "
                                  f"rho={args.rho:g}", rows))
     for row in results:
-        print(json.dumps(row))
+        print(json.dumps(row, allow_nan=False))
     out = pathlib.Path(args.out or pathlib.Path(args.run) / "warehouse-eval.json")
-    out.write_text(json.dumps(results, indent=1))
+    out.write_text(json.dumps(results, indent=1, allow_nan=False))
     return 0
 
 

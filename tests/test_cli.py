@@ -498,7 +498,9 @@ def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_p
     script["main"].__globals__["run_episode"] = recorded  # run_path returns a copy of them
     assert script["main"]([str(run), "--horizons", "2,3", "--episodes", "2", "--steps", "8",
                            "--push-at", "4"]) == 0
-    rows = json.loads((run / "warehouse-eval.json").read_text())
+    rows = json.loads((run / "warehouse-eval.json").read_text(),
+                      parse_constant=lambda name: pytest.fail(f"{name} is not strict JSON"))
+    assert all(row["offset_after_push_40_50"] is None for row in rows)  # 8 steps: no such window
     assert [row["agent"].split(" H=")[0] for row in rows] == [
         "random", "demonstrator", "active inference", "active inference"]
     assert len(episodes) == 8 and episodes[0] != episodes[1]  # two layouts...
