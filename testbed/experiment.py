@@ -640,13 +640,14 @@ def read_stored(path: pathlib.Path) -> dict:
     try:
         stored = json.loads(pathlib.Path(path).read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
-        stored = error
-    if not isinstance(stored, dict):
-        problem = stored if isinstance(stored, Exception) else f"a JSON {type(stored).__name__}"
-        raise ValueError(f"{path} is damaged ({problem}), not a JSON object as the experiment "
-                         "wrote it; restore it (git checkout, a backup) or delete it so that "
-                         "the next run computes it again")
-    return stored
+        problem = str(error)
+    else:
+        if isinstance(stored, dict):
+            return stored
+        problem = f"a JSON {type(stored).__name__}"
+    raise ValueError(f"{path} is damaged ({problem}), not a JSON object as the experiment "
+                     "wrote it; restore it (git checkout, a backup) or delete it so that the "
+                     "next run computes it again")
 
 
 def _stored(out: pathlib.Path, cell: Cell) -> dict | None:
