@@ -905,8 +905,9 @@ def stored_seeds(out) -> int | None:
 
 
 def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
-    """Refuse a folder that holds another task's or preset's experiment, or one on another
-    env version (its cells would not be comparable). A folder with no manifest passes."""
+    """Refuse a folder that holds another task's or preset's experiment, one on another env
+    version, or cells made under settings the preset no longer has (their cells would not be
+    comparable). A folder with no manifest passes."""
     manifest_path = pathlib.Path(out) / "experiment.json"
     if not manifest_path.is_file():
         return
@@ -918,6 +919,51 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
                          f"not {expected['env_id']} ({task} {preset} was asked); use "
                          f"--task {previous.get('task')} --preset {previous.get('preset')} or "
                          f"another --out")
+    changed = changed_settings(previous.get("protocol") or {}, PROTOCOLS[task, preset],
+                               stored_agents(pathlib.Path(out)))
+    if changed:
+        lines = "; ".join(f"{agent}: {', '.join(diffs)}" for agent, diffs in changed.items())
+        raise ValueError(f"{out} holds cells made under other {task} {preset} settings than "
+                         f"the code's ({lines}); delete those agents' cells (and their models) "
+                         f"to compute them under the new settings, or use another --out")
+
+
+def stored_agents(out: pathlib.Path) -> set[str]:
+    """The agents with a stored cell in ``out``."""
+    return {read_stored(path).get("agent") for path in (out / "cells").glob("*.json")}
+
+
+def agent_settings(protocol: dict, agent: str) -> dict:
+    """The settings of a protocol (as stored, plain JSON) that ``agent``'s cells depend on."""
+    shared = {k: protocol.get(k) for k in ("evaluation_episodes", "max_steps")}
+    arms = protocol.get("active_inference") or {}
+    return {**shared, **(arms[agent] if agent in arms else protocol.get("dqn") or {})}
+
+
+def changed_settings(stored: dict, protocol: Protocol, agents) -> dict[str, list[str]]:
+    """Agent -> ``"setting: stored -> now"`` for each setting of ``agents`` that the stored
+    protocol holds with another value. A setting the stored protocol lacks is older than the
+    record of it and passes (adding one to :class:`Protocol` keeps its old value as default)."""
+    now = json.loads(json.dumps(dataclasses.asdict(protocol)))  # tuples as lists, like stored
+    changed = {}
+    for agent in sorted(a for a in agents if a in protocol.agents):
+        before, after = _flat(agent_settings(stored, agent)), _flat(agent_settings(now, agent))
+        diffs = [f"{key}: {before[key]} -> {after.get(key)}" for key in sorted(before)
+                 if key in after and before[key] != after[key]
+                 or key not in after and before[key] is not None]
+        if diffs:
+            changed[agent] = diffs
+    return changed
+
+
+def _flat(settings: dict, prefix: str = "") -> dict:
+    flat = {}
+    for key, value in settings.items():
+        if isinstance(value, dict):
+            flat.update(_flat(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
 
 
 def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=None,

@@ -413,6 +413,40 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
     assert "unknown agents ['dqn-cnn']" in capsys.readouterr().err
 
 
+def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
+    import dataclasses
+
+    from testbed.experiment import PROTOCOLS, TASKS
+
+    out = tmp_path / "se"
+    (out / "cells").mkdir(parents=True)
+    protocol = json.loads(json.dumps(dataclasses.asdict(PROTOCOLS["mountain-car", "smoke"])))
+    edited = {**protocol, "dqn": {**protocol["dqn"], "learning_rate": 0.01}}
+    del edited["active_inference"]["active-inference"]["selection_episodes"]  # an older record
+    edited["active_inference"]["active-inference-plus"]["planner"]["samples"] = 99
+    (out / "experiment.json").write_text(json.dumps(
+        {"task": "mountain-car", "env_id": TASKS["mountain-car"], "preset": "smoke",
+         "seeds": 1, "protocol": edited}))
+    (out / "cells" / "active-inference-1ep-seed0.json").write_text(json.dumps(
+        {"agent": "active-inference"}))
+    command = ["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
+               "--out", str(out)]
+    # the edited settings belong to agents without cells, the missing one is older than its record
+    assert main([*command, "--report"]) == 0
+    (out / "cells" / "dqn-state-1ep-seed0.json").write_text(json.dumps({"agent": "dqn-state"}))
+    (out / "cells" / "active-inference-plus-1ep-seed0.json").write_text(json.dumps(
+        {"agent": "active-inference-plus"}))
+    capsys.readouterr()
+    before = (out / "experiment.json").read_text()
+    for args in (command, [*command, "--report"]):
+        assert main(args) == 2
+        err = capsys.readouterr().err
+        assert "active-inference-plus: planner.samples: 99 -> 8" in err
+        assert "dqn-state: learning_rate: 0.01 -> 0.001" in err
+        assert "active-inference:" not in err and "delete those agents' cells" in err
+    assert (out / "experiment.json").read_text() == before
+
+
 def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypatch):
     import tempfile
 
