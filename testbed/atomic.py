@@ -71,3 +71,19 @@ def write_bytes(path, data: bytes) -> None:
 def write_text(path, text: str) -> None:
     """:func:`write_bytes` of ``text`` in UTF-8."""
     write_bytes(path, text.encode())
+
+
+def check_writable_file(path) -> pathlib.Path:
+    """Refuse, before the work that makes it, a file that could not be written: a folder by
+    that name, a parent that is a file, or a first existing parent that is not writable."""
+    path = pathlib.Path(path)
+    if path.is_dir():
+        raise ValueError(f"{path} is a folder; name the file to write")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise ValueError(f"{path}: its parent {parent} is a file, not a folder")
+            if not os.access(parent, os.W_OK | os.X_OK):
+                raise ValueError(f"{path}: the folder {parent} is not writable")
+            return path
+    return path

@@ -64,6 +64,10 @@ def _size(text: str) -> tuple[int, int]:
 def _rrd_path(value: str) -> str:
     if not value.endswith(".rrd"):
         raise argparse.ArgumentTypeError(f"a Rerun recording file must end in .rrd, got {value!r}")
+    try:  # checked before the work whose recording it is
+        atomic.check_writable_file(value)
+    except ValueError as error:
+        raise argparse.ArgumentTypeError(str(error)) from error
     return value
 
 
@@ -308,14 +312,19 @@ def cmd_dataset_render(args) -> None:
         dataset = datasets.open_dataset(args.directory)
     except (ValueError, datasets.DatasetError) as error:
         raise CommandError(str(error)) from error
+    if not dataset.total_episodes:
+        raise CommandError(f"{args.directory} holds no episodes to render (a generate stopped "
+                           "in its first episode?); generate it again or --resume it")
     if not 0 <= args.episode < dataset.total_episodes:
         raise CommandError(f"--episode must be in [0, {dataset.total_episodes - 1}], "
                            f"got {args.episode}")
     episode = next(iter(dataset.iterate_episodes([args.episode])))
     frames = episode.observations
+    if isinstance(frames, dict):  # rgbd: the colour picture beside the depth map
+        frames = frames.get("pixels")
     if not (isinstance(frames, np.ndarray) and frames.ndim == 4 and frames.shape[-1] == 3):
         raise CommandError("this dataset has no image observations to render; generate it with "
-                           "--obs-mode pixels")
+                           "--obs-mode pixels (or rgbd)")
     write_video(list(frames), out, args.fps)
     print(f"wrote {out.resolve()} ({len(frames)} frames)")
 
@@ -349,6 +358,10 @@ def cmd_train(args) -> None:
     if (pathlib.Path(args.out) / trainer.CHECKPOINT).exists() and not args.resume:
         raise CommandError(f"{args.out} already holds a run; pass --resume to continue it or "
                            "choose another --out")  # before --rrd truncates a recording
+    if args.resume and args.rrd and pathlib.Path(args.rrd).exists():
+        raise CommandError(f"--rrd {args.rrd} exists (the recording of the run before it "
+                           "stopped?); a resumed run records from its checkpoint's step on and "
+                           "would replace it: give --rrd another name")
     try:
         model_config, train_config = trainer.preset(args.preset, space, env_id)
     except TypeError as error:
@@ -380,6 +393,9 @@ def cmd_train(args) -> None:
         from viz.recording import TrainRecorder
 
         sequences = SequenceDataset(args.data, train_config.sequence_length)
+        if not len(sequences):
+            raise CommandError(f"{args.data} holds no sequences of length "
+                               f"{train_config.sequence_length}")  # the trainer's words
         recorder = TrainRecorder(args.rrd, sequences[0])
     finished = False
     try:
@@ -510,6 +526,8 @@ def cmd_run(args) -> None:
         if args.risk_metric == "whitened" and metric is None:
             raise CommandError(f"{args.preference} holds no risk metric; build one with "
                                "--from-expert --risk-metric whitened")
+        if args.risk_metric == "latent":  # asked for, over the metric the file holds
+            metric = None
     else:
         if args.risk_metric == "whitened":
             metric = _whitening_for(model, args.model)
@@ -607,15 +625,6 @@ def cmd_run(args) -> None:
         bar.update(1)
         bar.set_postfix(success=f"{np.mean([r['success'] for r in results]):.2f}")
     bar.close()
-    if recorder is not None:
-        recorder.close()
-        if args.rrd or args.spawn or args.connect:
-            print(f"wrote the Rerun recording {args.rrd}" if args.rrd else "streamed to Rerun")
-        if args.strip:
-            from viz.video import write_video
-
-            write_video(recorder.strips, args.strip, env.metadata["render_fps"])
-            print(f"wrote {pathlib.Path(args.strip).resolve()} (real | reconstructed | imagined)")
     summary = {"env_id": env_id, "model_env_id": trained_on, "episodes": args.episodes,
                "success_rate": float(np.mean([r["success"] for r in results])),
                "mean_return": float(np.mean([r["return"] for r in results])),
@@ -632,6 +641,15 @@ def cmd_run(args) -> None:
           f"mean steps {summary['mean_steps']:.1f} over {args.episodes} episodes; wrote {out}")
     if args.video:
         print(f"wrote {pathlib.Path(args.video).resolve()} (episode 0)")
+    if recorder is not None:  # after the summary, so that a failed write loses no results
+        recorder.close()
+        if args.rrd or args.spawn or args.connect:
+            print(f"wrote the Rerun recording {args.rrd}" if args.rrd else "streamed to Rerun")
+        if args.strip:
+            from viz.video import write_video
+
+            write_video(recorder.strips, args.strip, env.metadata["render_fps"])
+            print(f"wrote {pathlib.Path(args.strip).resolve()} (real | reconstructed | imagined)")
     return summary
 
 
@@ -646,11 +664,10 @@ def _check_run_outputs(args) -> None:
             except ValueError as error:
                 raise CommandError(f"{flag}: {error}") from error
     if args.summary:
-        summary = pathlib.Path(args.summary)
-        if summary.is_dir():
-            raise CommandError(f"--summary {summary} is a folder; name the JSON file to write")
-        if any(parent.exists() and not parent.is_dir() for parent in summary.parents):
-            raise CommandError(f"--summary {summary}: a parent of it is a file, not a folder")
+        try:
+            atomic.check_writable_file(args.summary)
+        except ValueError as error:
+            raise CommandError(f"--summary: {error}") from error
 
 
 def _sha256(path: pathlib.Path) -> str:
@@ -787,7 +804,12 @@ def cmd_viz(args) -> None:
         if file.read(3) != b"RRF":  # the magic of Rerun recording files (RRF2 in 0.2x)
             raise CommandError(f"{path} is not a Rerun recording; pass an .rrd written with "
                                "--rrd (a crashed command leaves NAME.partial.rrd)")
-    viewer = shutil.which("rerun") or str(pathlib.Path(sys.executable).parent / "rerun")
+    # the viewer of the rerun-sdk that wrote the file first: .rrd files do not cross versions
+    beside = pathlib.Path(sys.executable).parent / "rerun"
+    viewer = str(beside) if beside.is_file() else shutil.which("rerun")
+    if viewer is None:
+        raise CommandError("no Rerun viewer found (none beside this Python, none on PATH); "
+                           "pip install rerun-sdk")
     command = [viewer, str(path)] + (["--web-viewer", "--bind", "127.0.0.1"] if args.web else [])
     raise SystemExit(subprocess.call(command))
 
@@ -1012,9 +1034,10 @@ def build_parser() -> argparse.ArgumentParser:
     source.add_argument("--preference", help="a preference JSON file")
     source.add_argument("--from-expert", action="store_true",
                         help="build the preference from a demonstration (the default)")
-    sub.add_argument("--risk-metric", choices=("latent", "whitened"), default="latent",
+    sub.add_argument("--risk-metric", choices=("latent", "whitened"), default=None,
                      help="measure the risk in the raw latent (the paper's) or in the latent "
-                          "whitened over the run's training data (stored with the preference)")
+                          "whitened over the run's training data (stored with the preference); "
+                          "default: latent, or with --preference FILE the file's own")
     sub.add_argument("--preference-kind", choices=("end", "first", "spread"), default="end",
                      help="posterior at the demonstration's end (mountain car), first frame "
                           "(racing), or its spread (warehouse)")

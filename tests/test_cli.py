@@ -154,9 +154,14 @@ def test_generate_train_and_evaluate_a_model_end_to_end(tmp_path, capsys):
     assert "--resume" in capsys.readouterr().err
     assert recording.read_bytes() == b"an earlier recording"
     assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
-                 "--preset", "debug", "--resume", "--seed", "1", "--rrd", str(recording)]) == 2
+                 "--preset", "debug", "--resume", "--rrd", str(recording)]) == 2
+    assert "a resumed run records from its checkpoint's step on" in capsys.readouterr().err
+    assert recording.read_bytes() == b"an earlier recording"
+    resumed = tmp_path / "resumed.rrd"
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out", str(run),
+                 "--preset", "debug", "--resume", "--seed", "1", "--rrd", str(resumed)]) == 2
     assert "seed was 0, now 1" in capsys.readouterr().err
-    assert recording.read_bytes() == b"an earlier recording"  # a refused run publishes nothing
+    assert not resumed.exists()  # a refused run publishes nothing
     (tmp_path / "not-minari").mkdir()
     (tmp_path / "not-minari" / "metadata.json").write_text("{}")
     assert main(["train", "testbed/MountainCar-v1", "--data", str(tmp_path / "not-minari"),
@@ -272,6 +277,10 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
                  "--N", "4", "--max-steps", "2"]) == 0
     assert json.loads((run / "run-summary.json").read_text())["risk_metric"] == "whitened"
     assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
+                 str(run / "preference.json"), "--risk-metric", "latent", "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "4", "--max-steps", "2"]) == 0
+    assert json.loads((run / "run-summary.json").read_text())["risk_metric"] == "latent"
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--preference",
                  str(plain), "--risk-metric", "whitened"]) == 2
     assert "holds no risk metric" in capsys.readouterr().err
     elsewhere = tmp_path / "elsewhere"  # --out: the run's own writes go there, the model's
@@ -292,9 +301,15 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     for flag, path, message in (("--strip", "s.txt", "--strip: video file must end in"),
                                 ("--video", "v.txt", "--video: video file must end in"),
                                 ("--summary", str(tmp_path), "is a folder"),
-                                ("--summary", str(plain / "x.json"), "a parent of it is a file")):
+                                ("--summary", str(plain / "x.json"), "is a file, not a folder"),
+                                ("--strip", str(plain / "s.gif"), "is a file, not a folder"),
+                                ("--video", str(plain / "v.mp4"), "is a file, not a folder")):
         assert main(["run", "testbed/MountainCar-v1", "--model", str(run), flag, path]) == 2
         assert message in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse's refusal, before the model is loaded
+        main(["run", "testbed/MountainCar-v1", "--model", str(run), "--rrd",
+              str(plain / "x.rrd")])
+    assert f"its parent {plain} is a file, not a folder" in capsys.readouterr().err
     assert (run / "preference.json").read_bytes() == preference  # refused before any work
     with pytest.raises(SystemExit):
         main(["run", "testbed/MountainCar-v1", "--model", str(run), "--rrd", "x.rrd", "--spawn"])
@@ -476,6 +491,12 @@ def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatc
     logged = len((tmp_path / "run" / "metrics.jsonl").read_text().splitlines())
     assert rows["/train/loss"] == rows["/train/kl"] == logged
     assert rows["/reconstruction/real"] == rows["/reconstruction/posterior"] == -(-logged // 5)
+    # the reconstructions draw from their own generator: the same seed trains the same model
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "plain"), "--preset", "debug"]) == 0
+    losses = [[json.loads(line)["loss"] for line in (tmp_path / run / "metrics.jsonl")
+               .read_text().splitlines()] for run in ("run", "plain")]
+    assert losses[0] == losses[1]
 
 
 def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_path, capsys):
@@ -609,6 +630,32 @@ def test_viz_refuses_a_file_that_is_not_a_recording(tmp_path, capsys):
     notes.write_text("not a recording")
     assert main(["viz", str(notes)]) == 2
     assert "is not a Rerun recording" in capsys.readouterr().err
+
+
+def test_viz_opens_the_viewer_of_this_pythons_rerun_sdk_first(tmp_path, capsys, monkeypatch):
+    import subprocess
+
+    recording = tmp_path / "run.rrd"
+    recording.write_bytes(b"RRF2 and the rest")
+    sdk, elsewhere = tmp_path / "venv" / "bin", tmp_path / "usr" / "bin"
+    for folder in (sdk, elsewhere):
+        folder.mkdir(parents=True)
+        (folder / "rerun").write_text("#!/bin/sh\n")
+        (folder / "rerun").chmod(0o755)
+    opened = []
+    monkeypatch.setattr(subprocess, "call", lambda command: opened.append(command) or 0)
+    monkeypatch.setenv("PATH", str(elsewhere))
+    monkeypatch.setattr(sys, "executable", str(sdk / "python"))
+    with pytest.raises(SystemExit):
+        main(["viz", str(recording), "--web"])
+    assert opened == [[str(sdk / "rerun"), str(recording), "--web-viewer", "--bind", "127.0.0.1"]]
+    (sdk / "rerun").unlink()
+    with pytest.raises(SystemExit):
+        main(["viz", str(recording)])
+    assert opened[-1] == [str(elsewhere / "rerun"), str(recording)]
+    monkeypatch.setenv("PATH", str(tmp_path))
+    assert main(["viz", str(recording)]) == 2
+    assert "no Rerun viewer found" in capsys.readouterr().err
 
 
 def test_every_example_in_the_help_is_a_command_that_parses():

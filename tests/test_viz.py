@@ -46,6 +46,12 @@ def test_a_recording_path_must_end_in_rrd(tmp_path, capsys):
               str(tmp_path / "data"), "--rrd", str(tmp_path / "data.mp4")])
     assert "must end in .rrd" in capsys.readouterr().err
     assert not (tmp_path / "data").exists()
+    (tmp_path / "plain").write_text("a file")
+    with pytest.raises(SystemExit):  # refused before the dataset it would record
+        main(["generate", "testbed/MountainCar-v1", "--episodes", "1", "--out",
+              str(tmp_path / "data"), "--rrd", str(tmp_path / "plain" / "data.rrd")])
+    assert "is a file, not a folder" in capsys.readouterr().err
+    assert not (tmp_path / "data").exists()
 
 
 def test_a_recording_replaces_an_earlier_one_only_when_it_is_finished(tmp_path):

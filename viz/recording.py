@@ -369,7 +369,11 @@ class TrainRecorder:
         model.eval()
         device = model_device(model)  # the model trains there; the pictures come back here
         observations = self.sequence["observations"][None].to(device)
-        rollout = model.observe(observations, self.sequence["actions"][None].to(device))
+        # the filter samples: from a generator of its own, so that recording leaves the
+        # training's draws (and so the trained model) as they would be without it
+        with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+            torch.manual_seed(0)
+            rollout = model.observe(observations, self.sequence["actions"][None].to(device))
         means = torch.stack([p.mean for p in rollout["posteriors"]], 1)[0]
         decoded = model.decode(means).mean.cpu()
         targets = rollout["targets"][0].cpu()
@@ -444,7 +448,9 @@ def record_dataset(directory, path, *, max_episodes: int | None = None,
     dataset = open_dataset(directory)
     stream = rr.RecordingStream(application, make_default=False)
     space = dataset.observation_space
-    images = isinstance(space, gym.spaces.Box) and len(space.shape) == 3
+    parts = space.spaces.values() if isinstance(space, gym.spaces.Dict) else [space]
+    images = any(isinstance(part, gym.spaces.Box) and len(part.shape) in (2, 3)
+                 for part in parts)  # rgbd: its picture and depth map, in one 2D view
     file = _save_beside(stream, path, default_blueprint=rrb.Blueprint(rrb.Horizontal(
         (rrb.Spatial2DView if images else rrb.TimeSeriesView)(origin="real", name="observation"),
         rrb.TimeSeriesView(origin="action", name="action"),

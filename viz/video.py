@@ -14,10 +14,11 @@ VIDEO_SUFFIXES = (".gif", ".mp4")
 
 
 def check_video_path(path) -> pathlib.Path:
+    """A video file name that can be written (see :func:`testbed.atomic.check_writable_file`)."""
     path = pathlib.Path(path)
     if path.suffix.lower() not in VIDEO_SUFFIXES:
         raise ValueError(f"video file must end in {' or '.join(VIDEO_SUFFIXES)}, got {str(path)!r}")
-    return path
+    return atomic.check_writable_file(path)
 
 
 def write_video(frames: Iterable[np.ndarray], path, fps: float) -> pathlib.Path:

@@ -53,6 +53,21 @@ def test_train_killed_mid_run_resumes_to_the_uninterrupted_weights(dataset, tmp_
     assert all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_a_dataset_killed_in_its_first_episode_is_refused_by_what_reads_it(tmp_path):
+    data = tmp_path / "data"
+    crashed = _cli("generate", "testbed/MountainCar-v1", "--episodes", "2", "--max-steps", "20",
+                   "--obs-mode", "pixels", "--out", str(data), fault="mid-episode:1")
+    assert crashed.returncode == -9
+    common = ["testbed/MountainCar-v1", "--data", str(data), "--preset", "debug"]
+    for argv in ([], ["--rrd", str(tmp_path / "train.rrd")]):  # the recorder's first sequence
+        refused = _cli("train", *common, "--out", str(tmp_path / "run"), *argv)
+        assert refused.returncode == 2
+        assert f"{data} holds no sequences of length" in refused.stderr
+    refused = _cli("dataset", "render", str(data), "--out", str(tmp_path / "x.gif"))
+    assert refused.returncode == 2 and "holds no episodes to render" in refused.stderr
+    assert not (tmp_path / "run").exists() and not (tmp_path / "x.gif").exists()
+
+
 def test_truncated_corrupted_and_foreign_checkpoints_are_refused_and_left_alone(dataset,
                                                                                  tmp_path):
     run = tmp_path / "run"

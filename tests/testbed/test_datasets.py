@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 
+import imageio.v3 as iio
 import minari
 import numpy as np
 import pytest
@@ -318,3 +319,8 @@ def test_dict_observations_are_stored_per_key_and_the_model_refuses_them(tmp_pat
                  "--out", str(tmp_path / "run"), "--preset", "debug"]) == 2
     assert "--obs-mode pixels" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+    # its colour pictures are rendered, as a pixels dataset's are
+    assert main(["dataset", "render", str(tmp_path / "data"), "--out",
+                 str(tmp_path / "x.gif")]) == 0
+    assert "(7 frames)" in capsys.readouterr().out
+    assert iio.imread(tmp_path / "x.gif").shape == (7, 64, 64, 3)
