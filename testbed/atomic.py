@@ -37,6 +37,17 @@ def replacing(path, suffix: str = "") -> Iterator[str]:
             os.unlink(temporary)
 
 
+def remove_leftovers(path) -> list[pathlib.Path]:
+    """Delete the temporaries that writes of ``path`` killed midway (SIGKILL skips
+    :func:`replacing`'s clean-up) left beside it; returns them. Only for a file that no
+    other process is writing now."""
+    path = pathlib.Path(path)
+    leftovers = sorted(path.parent.glob(f".{path.name}.*"))
+    for leftover in leftovers:
+        leftover.unlink(missing_ok=True)
+    return leftovers
+
+
 def publish(temporary, path) -> None:
     """Rename the finished file ``temporary`` over ``path``: its bytes are synced first, so
     the rename cannot reach the disk before them, and the folder after."""

@@ -87,22 +87,15 @@ def memory_growth(env_id: str, resets: int, **kwargs) -> float:
 
 
 def _bare_rollout_rate(request) -> float:
-    """Frames/s of the same episodes as ``request`` with nothing written: the reference."""
-    from testbed.policies import make_policy
+    """Frames/s of ``request``'s episodes rolled out as ``generate`` rolls them out (the same
+    env, seeds, policy and action noise), nothing written: the reference. The env and its GL
+    context are made before the clock starts, as ``generate`` makes them before its own."""
+    from testbed import datasets
 
-    env = gym.make(request.env_id, **request.env_kwargs)
+    datasets.rollout_episode(request, 0)  # makes the env the episodes share
     frames, start = 0, time.perf_counter()
     for index in range(request.episodes):
-        seed = request.episode_seed(index)
-        act = make_policy(request.policy, env, seed)
-        observation, _ = env.reset(seed=seed)
-        frames += 1
-        while True:
-            observation, _, terminated, truncated, _ = env.step(act(observation))
-            frames += 1
-            if terminated or truncated:
-                break
-    env.close()
+        frames += datasets.rollout_episode(request, index)[1].steps + 1
     return frames / (time.perf_counter() - start)
 
 

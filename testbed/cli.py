@@ -201,6 +201,7 @@ def cmd_render(args) -> None:
         out = check_video_path(args.out)
     except ValueError as error:
         raise CommandError(str(error)) from error
+    _check_video_fits(args.steps + 1, args.size)
     episode = record_episode(env_id, args.policy, args.steps, seed=args.seed,
                              render_size=args.size, render_quality=args.quality)
     write_video(episode.frames, out, episode.fps)
@@ -208,6 +209,19 @@ def cmd_render(args) -> None:
     print(f"{env_id}, {args.policy} policy: {episode.steps} steps, "
           f"return {episode.total_reward:.1f}, {outcome}")
     print(f"wrote {out.resolve()}")
+
+
+def _check_video_fits(frames: int, size: tuple[int, int]) -> None:
+    """Refuse, before the rollout, a video whose frames would not fit in memory: they are
+    kept, then stacked once more for the encoder."""
+    import psutil
+
+    needed = 2 * frames * size[0] * size[1] * 3
+    available = psutil.virtual_memory().available
+    if needed > available:
+        raise CommandError(f"{frames} frames of {size[0]}x{size[1]} need about "
+                           f"{needed / 2**30:.1f} GiB to encode and {available / 2**30:.1f} GiB "
+                           "is free; lower --steps or --size")
 
 
 def cmd_bench(args) -> None:

@@ -74,6 +74,8 @@ class GenerationRequest:
             )
         if not isinstance(self.episodes, int) or self.episodes < 1:
             raise DatasetError(f"--episodes must be a positive integer, got {self.episodes!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise DatasetError(f"--seed must be a non-negative integer, got {self.seed!r}")
         if self.max_steps is not None and self.max_steps < 1:
             raise DatasetError(f"--max-steps must be positive, got {self.max_steps!r}")
         if not 0.0 <= self.noise <= 1.0:
@@ -193,9 +195,16 @@ def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool)
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def _nbytes(value) -> int:
+    """The bytes of an array, or of every array in a dict of them (rgbd observations)."""
+    if isinstance(value, dict):
+        return sum(_nbytes(item) for item in value.values())
+    return np.asarray(value).nbytes
+
+
 def _check_free_space(directory: pathlib.Path, buffer) -> None:
     """Refuse an episode the disk cannot hold (HDF5 can crash on a full disk mid-write)."""
-    needed = 2 * sum(np.asarray(part).nbytes for part in (
+    needed = 2 * sum(_nbytes(part) for part in (
         buffer.observations, buffer.actions, buffer.rewards)) + (1 << 20)
     free = shutil.disk_usage(directory).free
     if free < needed:
@@ -319,7 +328,7 @@ def _base_metadata(request: GenerationRequest) -> dict:
             "format_version": DATASET_FORMAT_VERSION,
             "request": request.to_json(),
             "package_version": testbed.__version__,
-            "renderer": _renderer_string(request),
+            "renderer": _renderer_string(env.observation_space),
             "jpeg_quality": 75 if request.jpeg else None,
             "env_kwargs": {k: v for k, v in (spec.kwargs if spec else {}).items()},
         },
@@ -332,9 +341,12 @@ def _base_metadata(request: GenerationRequest) -> dict:
     return metadata
 
 
-def _renderer_string(request: GenerationRequest) -> str:
-    """The GL renderer that drew the observations (a tiny context in the driver to ask)."""
-    if request.env_kwargs.get("obs_mode") != "pixels":
+def _renderer_string(space: gym.Space) -> str:
+    """The GL renderer that drew the observations (a tiny context in the driver to ask), if
+    they hold a picture: pixels or rgbd, asked for or the env's default."""
+    parts = space.spaces.values() if isinstance(space, gym.spaces.Dict) else [space]
+    if not any(isinstance(part, gym.spaces.Box) and part.dtype == np.uint8
+               and len(part.shape) == 3 for part in parts):
         return "none (no pixel observations)"
     from testbed import rendering
 
@@ -367,6 +379,8 @@ def prepare(
                     f"--resume must repeat the original request; {', '.join(changed)} "
                     f"differ from {record}"
                 )
+            for name in ("main_data.hdf5", "metadata.json"):  # left by a kill mid-write
+                atomic.remove_leftovers(directory / name)
         elif overwrite:
             if not (record.is_file() or (directory / "metadata.json").is_file()):
                 raise DatasetError(f"refusing to overwrite {directory}: it is not a dataset folder")
@@ -420,8 +434,12 @@ def _record_episodes(request: GenerationRequest, todo: list[int], directory: pat
         with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
                                                     initializer=_worker_init) as pool:
             jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
-            for job in concurrent.futures.as_completed(jobs):
-                finished(job.result())
+            try:
+                for job in concurrent.futures.as_completed(jobs):
+                    finished(job.result())
+            except BaseException:  # Ctrl-C or a failed episode: no new episodes start
+                pool.shutdown(wait=False, cancel_futures=True)
+                raise
 
 
 def generate(

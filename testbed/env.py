@@ -173,8 +173,16 @@ class MujocoEnv(gym.Env):
         return self._video_renderer.render(self.physics.data)
 
     def close(self):
+        """Close every renderer, even if one refuses (see :meth:`CameraRenderer.close`); the
+        first refusal is raised after the others are closed."""
+        refusals = []
         for renderer in self.renderers():
-            renderer.close()
+            try:
+                renderer.close()
+            except RuntimeError as error:
+                refusals.append(error)
+        if refusals:
+            raise refusals[0]
         self._observation_renderer = self._video_renderer = self._depth_renderer = None
 
     # ----- shared machinery ----------------------------------------------------------

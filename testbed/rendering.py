@@ -86,6 +86,13 @@ class CameraRenderer:
         try:
             self._renderer = mujoco.Renderer(model, height, width, max_geom=model.ngeom + 64)
         except Exception as error:
+            late = gl.configure().failures.get("order")
+            if late:  # mujoco read MUJOCO_GL (unset: GLFW, which needs a display) at import
+                raise gl.RenderBackendError(
+                    f"could not create a {width}x{height} off-screen GL context: {error}\n"
+                    f"{late}, and mujoco took its own default backend; set MUJOCO_GL=egl (or "
+                    "osmesa) in the environment, or import testbed or tasks before mujoco"
+                ) from error
             raise gl.RenderBackendError(
                 f"could not create a {width}x{height} off-screen GL context with "
                 f"MUJOCO_GL={gl.configure().backend}: {error}\n"
@@ -122,8 +129,14 @@ class CameraRenderer:
         mujoco.mjr_uploadMesh(self._model, self._renderer._mjr_context, mesh_id)
 
     def close(self) -> None:
-        """Free the GL context; safe to call twice. Call it from the creating thread."""
-        renderer, self._renderer = getattr(self, "_renderer", None), None
+        """Free the GL context; safe to call twice. From another thread than the creating one
+        it raises, touching no GL: the context can be made current only where it was made."""
+        renderer = getattr(self, "_renderer", None)
+        if renderer is not None and self._current_thread() != self._thread:
+            raise RuntimeError(f"a renderer made in thread {self._thread} was closed from thread "
+                               f"{self._current_thread()}; close it (or its env) in the thread "
+                               "that made it")
+        self._renderer = None
         if renderer is not None:
             renderer.close()
 

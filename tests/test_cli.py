@@ -57,6 +57,10 @@ def test_render_writes_a_video_of_the_episode(tmp_path, capsys, suffix):
     (["render", "testbed/MountainCar-v1", "--out", "x.avi"], "must end in .gif or .mp4"),
     (["generate", "testbed/MountainCar-v1", "--episodes", "2", "--out", "d", "--ray",
       "--workers", "2"], "give one of them"),
+    (["generate", "testbed/MountainCar-v1", "--episodes", "2", "--out", "d", "--seed", "-1"],
+     "--seed must be a non-negative integer"),
+    (["render", "testbed/MountainCar-v1", "--out", "x.mp4", "--steps", "100000000", "--size",
+      "64"], "lower --steps or --size"),  # 2.5 TB of frames, refused before the rollout
 ])
 def test_bad_arguments_give_one_clear_line(tmp_path, capsys, argv, message, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -68,7 +68,8 @@ def test_dataset_loads_with_minaris_own_api_and_holds_ground_truth(reference):
     np.testing.assert_allclose(episode.observations[:, 0], episode.infos["position"], atol=1e-6)
     metadata = json.loads((reference / "metadata.json").read_text())
     assert metadata["testbed"]["request"]["policy"] == "switching"
-    assert metadata["testbed"]["package_version"] and metadata["testbed"]["renderer"]
+    assert metadata["testbed"]["package_version"]
+    assert metadata["testbed"]["renderer"] == "none (no pixel observations)"
     assert dataset.recover_environment().spec.id == "testbed/MountainCar-v1"
 
 
@@ -130,6 +131,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_dataset(point, reference, tm
     assert resumed.returncode == 0, resumed.stderr
     _assert_same(_contents(directory), _contents(reference))
     assert not (directory / "staging").exists()
+    assert not list(directory.glob(".*"))  # nor a temporary the kill left mid-write
 
 
 def _fake_shard(directory, index):
@@ -221,6 +223,7 @@ def test_overwrite_refuses_a_folder_that_is_not_a_dataset(tmp_path):
         ({"policy": "greedy"}, "unknown policy"),
         ({"episodes": 0}, "--episodes must be a positive integer"),
         ({"noise": 2.0}, "--noise is a probability"),
+        ({"seed": -1}, "--seed must be a non-negative integer"),
     ],
 )
 def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
@@ -228,6 +231,32 @@ def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
     with pytest.raises(datasets.DatasetError, match=message):
         datasets.generate(tmp_path / "data", datasets.GenerationRequest(**fields))
     assert not (tmp_path / "data").exists()
+
+
+def test_an_interrupted_pool_starts_no_new_episodes(tmp_path):
+    def interrupt(summary, published):
+        raise KeyboardInterrupt
+
+    request = datasets.GenerationRequest("testbed/MountainCar-v1", 40, "random", 0, 100,
+                                         env_kwargs={"obs_mode": "pixels", "image_size": 16})
+    with pytest.raises(KeyboardInterrupt):
+        datasets.generate(tmp_path / "data", request, workers=2, progress=interrupt)
+    # the episodes running, or handed to a worker, when it came; not the other thirty-odd
+    assert len(list((tmp_path / "data").glob("episodes/*"))) <= 8
+
+
+def test_the_free_space_check_counts_every_part_of_a_dict_observation(tmp_path, monkeypatch):
+    import types
+
+    pictures = np.zeros((100, 64, 64, 3), np.uint8)  # 1.2 MB each part
+    buffer = types.SimpleNamespace(observations={"pixels": pictures, "depth": pictures},
+                                   actions=np.zeros(99), rewards=np.zeros(99))
+    monkeypatch.setattr(datasets.shutil, "disk_usage",
+                        lambda path: types.SimpleNamespace(free=5_000_000))
+    with pytest.raises(datasets.DatasetError, match="no space left"):
+        datasets._check_free_space(tmp_path, buffer)
+    buffer.observations = {"pixels": pictures[:10]}
+    datasets._check_free_space(tmp_path, buffer)
 
 
 def test_bad_environment_arguments_are_refused_before_an_overwrite_deletes_anything(
@@ -315,6 +344,8 @@ def test_dict_observations_are_stored_per_key_and_the_model_refuses_them(tmp_pat
     assert episode.observations["pixels"].shape == (7, 64, 64, 3)
     assert episode.observations["depth"].shape == (7, 64, 64)
     assert float(episode.observations["depth"].min()) > 0
+    metadata = json.loads((tmp_path / "data" / "metadata.json").read_text())
+    assert not metadata["testbed"]["renderer"].startswith("none")  # its pictures were drawn
     assert main(["train", "testbed/WarehouseDiscrete-v0", "--data", str(tmp_path / "data"),
                  "--out", str(tmp_path / "run"), "--preset", "debug"]) == 2
     assert "--obs-mode pixels" in capsys.readouterr().err

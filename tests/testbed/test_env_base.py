@@ -24,6 +24,29 @@ def test_renderer_is_created_lazily_reused_and_closed_twice_safely():
     env.close()
 
 
+def test_closing_from_another_thread_is_refused_before_any_gl_call():
+    import threading
+
+    env = gym.make("testbed/MountainCar-v1", obs_mode="pixels", render_mode="rgb_array").unwrapped
+    env.reset(seed=0)
+    env.render()
+    refused = []
+
+    def close_elsewhere():
+        try:
+            env.close()
+        except RuntimeError as error:
+            refused.append(str(error))
+
+    thread = threading.Thread(target=close_elsewhere)
+    thread.start()
+    thread.join()
+    assert len(refused) == 1 and "close it (or its env) in the thread that made it" in refused[0]
+    assert len(env.renderers()) == 2  # both still open, and closed here as usual
+    env.close()
+    assert env.renderers() == []
+
+
 def test_many_resets_with_renders_do_not_grow_memory():
     growth = memory_growth("testbed/MountainCar-v1", 2000, obs_mode="state")
     assert growth < 20, f"memory grew by {growth:.1f} MB over 2000 resets"

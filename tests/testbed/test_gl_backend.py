@@ -28,6 +28,19 @@ def test_backend_is_chosen_before_mujoco_and_llvmpipe_runs_single_threaded():
         assert threads == "0"
 
 
+def test_mujoco_imported_first_gives_an_error_that_names_the_import_order():
+    code = ("import os; os.environ.pop('DISPLAY', None); os.environ.pop('WAYLAND_DISPLAY', None)\n"
+            "import mujoco, gymnasium as gym, tasks\n"
+            "from testbed.gl import RenderBackendError\n"
+            "try:\n    gym.make('testbed/MountainCar-v1', obs_mode='pixels').reset(seed=0)\n"
+            "except RenderBackendError as error:\n    print(error)")
+    result = _run(code)
+    assert result.returncode == 0, result.stderr
+    assert "mujoco was imported before testbed" in result.stdout
+    assert "set MUJOCO_GL=egl (or osmesa) in the environment" in result.stdout
+    assert "apt-get" not in result.stdout  # nothing is missing: the order was wrong
+
+
 def test_users_backend_and_thread_count_are_honoured():
     result = _run("import testbed, os; "
                   "print(os.environ['MUJOCO_GL'], os.environ['LP_NUM_THREADS'])",
