@@ -458,7 +458,39 @@ def generate(
     if not isinstance(workers, int) or workers < 1:
         raise DatasetError(f"--workers must be a positive integer, got {workers!r}")
     metadata = _base_metadata(request)  # makes the env: bad kwargs fail before prepare()
-    prepare(directory, request, resume=resume, overwrite=overwrite)
+    with contextlib.ExitStack() as locks:
+        existed = directory.is_dir()
+        if existed:  # before prepare() resumes or deletes another run's work
+            locks.enter_context(_writing(directory))
+        prepare(directory, request, resume=resume, overwrite=overwrite)
+        if overwrite or not existed:  # a folder prepare() made: hold that one too
+            locks.enter_context(_writing(directory))
+        return _generate_into(directory, request, metadata, workers, ray_address, progress)
+
+
+@contextlib.contextmanager
+def _writing(directory: pathlib.Path):
+    """Hold the dataset folder for one ``generate`` at a time (an advisory lock, dropped
+    when the process ends, however it ends)."""
+    import fcntl
+
+    descriptor = os.open(directory, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise DatasetError(f"another testbed generate is writing {directory}; let it finish "
+                               "(or stop it), then --resume") from None
+        except OSError as error:  # a filesystem without locks (some NFS): run unguarded
+            if error.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
+                raise
+        yield
+    finally:
+        os.close(descriptor)
+
+
+def _generate_into(directory: pathlib.Path, request: GenerationRequest, metadata: dict,
+                   workers: int, ray_address: str | None, progress) -> dict:
     writer = DatasetWriter(directory, request, metadata)
     writer.publish_ready()  # what a previous run finished is visible at once
     todo = [i for i in range(request.episodes) if not _shard_dir(directory, i).is_dir()]

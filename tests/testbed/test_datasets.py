@@ -245,6 +245,24 @@ def test_an_interrupted_pool_starts_no_new_episodes(tmp_path):
     assert len(list((tmp_path / "data").glob("episodes/*"))) <= 8
 
 
+def test_a_folder_another_generate_is_writing_is_refused(reference, tmp_path):
+    import fcntl
+
+    busy = tmp_path / "busy"
+    shutil.copytree(reference, busy)
+    before = _contents(busy)
+    held = os.open(busy, os.O_RDONLY)  # as the other run holds it
+    try:
+        fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        for flags in ({"resume": True}, {"overwrite": True}):
+            with pytest.raises(datasets.DatasetError, match="another testbed generate is writing"):
+                datasets.generate(busy, REQUEST, **flags)
+    finally:
+        os.close(held)
+    _assert_same(_contents(busy), before)
+    assert datasets.generate(busy, REQUEST, resume=True)["new_frames"] == 0  # free again
+
+
 def test_the_free_space_check_counts_every_part_of_a_dict_observation(tmp_path, monkeypatch):
     import types
 
