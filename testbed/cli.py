@@ -741,6 +741,14 @@ def _budgets(text: str) -> list[int]:
     return budgets
 
 
+def _agent_list(text: str) -> list[str]:
+    agents = [name.strip() for name in text.split(",")]
+    if not all(agents):  # an empty shell variable must not mean every arm
+        raise argparse.ArgumentTypeError(f"expected comma-separated arm names, e.g. "
+                                         f"dqn-state,dqn-stack4; got {text!r}")
+    return agents
+
+
 def cmd_experiment(args) -> None:
     import tasks  # noqa: F401  (registers the ids)
     from testbed import experiment
@@ -760,7 +768,10 @@ def _experiment(args, out: pathlib.Path, seeds: int) -> None:
     if args.report:
         chosen = [flag for flag, value in (("--agents", args.agents), ("--budgets", args.budgets),
                                            ("--only-seeds", args.only_seeds),
-                                           ("--workers", args.workers), ("--ray", args.ray))
+                                           ("--workers", args.workers), ("--ray", args.ray),
+                                           ("--device", None if args.device == "auto"
+                                            else args.device),
+                                           ("--quiet", args.quiet or None))
                   if value is not None]
         if chosen:  # the run's own command with --report added is a natural thing to type
             print(f"note: --report runs nothing and reports every stored cell; "
@@ -778,18 +789,23 @@ def _experiment(args, out: pathlib.Path, seeds: int) -> None:
             print(f"{experiment.cells(len(names))} left out: {reason}; rerun the experiment's "
                   "command to run them again (an active-inference cell with its kept model "
                   "where kept)")
+        outside = experiment.outside_grid(out, args.task)
+        if outside:
+            print(f"{experiment.cells(len(outside))} left out: outside the {args.task} "
+                  f"{args.preset} grid (an arm, budget or seed it no longer has): "
+                  f"{', '.join(outside)}")
         failed = experiment.unretried_failures(out)
         if failed:
             print(f"{experiment.cells(len(failed))} failed and not retried yet "
                   f"({', '.join(failed)}); tracebacks in {out / 'failures'}")
         return
     workers = _local_workers(args)
-    if args.ray is None:  # Ray's nodes may have GPUs that this machine lacks
+    if args.ray in (None, "local"):  # a cluster's nodes may have GPUs this machine lacks
         _device(args.device)
     try:
         experiment.run(args.task, args.preset, seeds, args.out, workers=workers,
                        ray_address=args.ray,
-                       agents=args.agents.split(",") if args.agents else None,
+                       agents=args.agents,
                        budgets=args.budgets, only_seeds=args.only_seeds,
                        progress=lambda line: print(line, flush=True),  # a log shows each cell
                        phases=not args.quiet, device=args.device)
@@ -1118,7 +1134,8 @@ def build_parser() -> argparse.ArgumentParser:
                           "when no address is given (results return to this process, which "
                           "writes them)")
     sub.add_argument("--out", required=True, help="experiment folder (finished cells are kept)")
-    sub.add_argument("--agents", help="comma-separated subset of the arms, e.g. dqn-state")
+    sub.add_argument("--agents", type=_agent_list, metavar="ARM[,ARM...]",
+                     help="comma-separated subset of the arms, e.g. dqn-state")
     sub.add_argument("--budgets", type=_budgets, metavar="N[,N...]",
                      help="run only these budgets (episodes), e.g. 100")
     sub.add_argument("--only-seeds", type=_seed_list, metavar="S[,S...]",

@@ -15,6 +15,7 @@ import contextlib
 import csv
 import dataclasses
 import functools
+import hashlib
 import io
 import json
 import multiprocessing
@@ -437,11 +438,8 @@ def _train_cell_model(cell: Cell, protocol: Protocol, work: pathlib.Path,
         TASKS[cell.task], cell.budget, policy, cell.seed, max_steps=protocol.max_steps),
         workers=1)
     space = minari.MinariDataset(data).observation_space
-    model_config, train_config = trainer.preset(arm.train_preset, space)
-    if arm.train_steps:
-        train_config.steps = arm.train_steps
+    model_config, train_config = cell_training(arm, space)
     train_config.seed = cell.seed
-    train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
     say(f"training the model for {train_config.steps} steps")
     started = time.perf_counter()
     trainer.train(data, folder, model_config, train_config, cache_root=work / "cache",
@@ -708,6 +706,20 @@ def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict
             "evaluations": _known_evaluations(out, cell, protocol, folder)}
 
 
+def model_fingerprint(folder: pathlib.Path) -> str:
+    """SHA-256 of a kept model's weights (names and bytes, in order) and its preference file:
+    what two cells planned with, whatever else the checkpoint records (paths, optimiser)."""
+    from training.trainer import load_checkpoint
+
+    weights = load_checkpoint(folder / "checkpoint.pt")["model"]
+    digest = hashlib.sha256()
+    for name in sorted(weights):
+        digest.update(name.encode())
+        digest.update(weights[name].detach().cpu().contiguous().numpy().tobytes())
+    digest.update((folder / PREFERENCE).read_bytes())
+    return digest.hexdigest()
+
+
 def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
                        folder: pathlib.Path) -> dict:
     """Horizon (a string) -> the scores and name (``cell``) of a stored evaluation that
@@ -717,11 +729,13 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
     can tip a close decision). Evaluations of protocol 1, or themselves copied, do not
     count."""
     arm = protocol.active_inference[cell.agent]
-    model = str(folder.relative_to(out))
+    model, fingerprint = str(folder.relative_to(out)), model_fingerprint(folder)
     known = {}
     for name, other in sorted(protocol.active_inference.items()):
         stored = _stored(out, Cell(cell.task, name, cell.budget, cell.seed))
         if (name == cell.agent or stored is None or stored.get("model") != model
+                # the folder retrained since (cells before 2026-12-20 did not record it)
+                or stored.get("model_sha256", fingerprint) != fingerprint
                 or evaluated_before_resets(stored) or "evaluation_from" in stored
                 or not all(key in stored for key in EVALUATION_SCORES)):
             continue
@@ -782,6 +796,7 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
                 if key in replaced} | {"commit": replaced.get("provenance", {}).get("commit")}
     if folder is not None:
         result["model"] = str(folder.relative_to(out))
+        result["model_sha256"] = model_fingerprint(folder)
         if protocol is not None:
             # cells before the device was recorded all planned on the CPU
             device = result.get("device", {}).get("type", "cpu")
@@ -919,7 +934,7 @@ def check_folder(out: pathlib.Path, task: str, preset: str) -> None:
                          f"not {expected['env_id']} ({task} {preset} was asked); use "
                          f"--task {previous.get('task')} --preset {previous.get('preset')} or "
                          f"another --out")
-    changed = changed_settings(previous.get("protocol") or {}, PROTOCOLS[task, preset],
+    changed = changed_settings(previous, settings_record(task, PROTOCOLS[task, preset]),
                                stored_agents(pathlib.Path(out)))
     if changed:
         lines = "; ".join(f"{agent}: {', '.join(diffs)}" for agent, diffs in changed.items())
@@ -933,20 +948,60 @@ def stored_agents(out: pathlib.Path) -> set[str]:
     return {read_stored(path).get("agent") for path in (out / "cells").glob("*.json")}
 
 
-def agent_settings(protocol: dict, agent: str) -> dict:
-    """The settings of a protocol (as stored, plain JSON) that ``agent``'s cells depend on."""
+def settings_record(task: str, protocol: Protocol) -> dict:
+    """The settings a folder's cells are made under, as its manifest records them: the
+    protocol, and what its names resolve to (each active-inference arm's model and training
+    configuration, from its preset and overrides; the episode seeds of evaluation and
+    selection), so that an edit to a preset is caught as well as an edit to the protocol."""
+    import tasks  # noqa: F401  (registers the ids, for a caller that has not)
+
+    with contextlib.closing(gym.make(TASKS[task])) as env:
+        space = env.observation_space
+    training = {}
+    for name, arm in protocol.active_inference.items():
+        model_config, train_config = cell_training(arm, space)
+        training[name] = {"model": dataclasses.asdict(model_config),
+                          "train": {k: v for k, v in dataclasses.asdict(train_config).items()
+                                    if k != "seed"}}  # the cell's own
+    resolved = {"training": training,
+                "episode_seeds": {"evaluation": EVALUATION_SEED, "selection": SELECTION_SEED}}
+    return json.loads(json.dumps({"protocol": dataclasses.asdict(protocol),
+                                  "resolved": resolved}))  # tuples as lists, as stored
+
+
+def cell_training(arm: ActiveInferenceArm, space):
+    """The model and training configuration an arm's cells train with (seed aside)."""
+    from training import trainer
+
+    model_config, train_config = trainer.preset(arm.train_preset, space)
+    if arm.train_steps:
+        train_config.steps = arm.train_steps
+    train_config.absorbing, train_config.overshooting = arm.absorbing, arm.overshooting
+    return model_config, train_config
+
+
+def agent_settings(record: dict, agent: str) -> dict:
+    """The settings of a record (:func:`settings_record`, or a manifest) that ``agent``'s
+    cells depend on."""
+    protocol, resolved = record.get("protocol") or {}, record.get("resolved") or {}
     shared = {k: protocol.get(k) for k in ("evaluation_episodes", "max_steps")}
+    if "episode_seeds" in resolved:
+        shared["episode_seeds"] = resolved["episode_seeds"]
     arms = protocol.get("active_inference") or {}
-    return {**shared, **(arms[agent] if agent in arms else protocol.get("dqn") or {})}
+    if agent not in arms:
+        return {**shared, **(protocol.get("dqn") or {})}
+    training = resolved.get("training", {}).get(agent)
+    return {**shared, **arms[agent], **({"training": training} if training else {})}
 
 
-def changed_settings(stored: dict, protocol: Protocol, agents) -> dict[str, list[str]]:
-    """Agent -> ``"setting: stored -> now"`` for each setting of ``agents`` that the stored
-    protocol holds with another value. A setting the stored protocol lacks is older than the
-    record of it and passes (adding one to :class:`Protocol` keeps its old value as default)."""
-    now = json.loads(json.dumps(dataclasses.asdict(protocol)))  # tuples as lists, like stored
+def changed_settings(stored: dict, now: dict, agents) -> dict[str, list[str]]:
+    """Agent -> ``"setting: stored -> now"`` for each setting of ``agents`` (those of the
+    protocol ``now`` records) that ``stored`` holds with another value. A setting the stored
+    record lacks is older than the record of it and passes (adding one keeps its old value
+    as default)."""
     changed = {}
-    for agent in sorted(a for a in agents if a in protocol.agents):
+    known = (now.get("protocol") or {}).get("agents") or []
+    for agent in sorted(a for a in agents if a in known):
         before, after = _flat(agent_settings(stored, agent)), _flat(agent_settings(now, agent))
         diffs = [f"{key}: {before[key]} -> {after.get(key)}" for key in sorted(before)
                  if key in after and before[key] != after[key]
@@ -974,8 +1029,8 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     then write the tables and the figure; returns all results. Two runs may share ``out``:
     cells are written atomically, the tables by one run at a time. ``phases``: each cell
     prints its phases (see :func:`compute_cell`). ``device`` (:mod:`training.devices`) is
-    checked here, before any cell, unless the cells run on Ray (whose nodes may have GPUs
-    this machine lacks)."""
+    checked here, before any cell, unless the cells run on a Ray cluster (whose nodes may
+    have GPUs this machine lacks; a local instance has this machine's)."""
     if (task, preset) not in PROTOCOLS:
         raise ValueError(f"no protocol for task {task!r} and preset {preset!r}; tasks are "
                          f"{sorted(TASKS)} and presets smoke, paper")
@@ -992,7 +1047,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
         raise ValueError(f"unknown seeds {sorted(unknown_seeds)}; --seeds {seeds} has seeds "
                          f"{seed_ranges(range(seeds))} (raise --seeds for more)")
     check_device_name(device)
-    if ray_address is None:
+    if ray_address in (None, "local"):  # a local instance has this machine's devices
         resolve_device(device)
     out = pathlib.Path(out).resolve()  # Minari mishandles relative dataset paths
     (out / "cells").mkdir(parents=True, exist_ok=True)
@@ -1002,7 +1057,7 @@ def run(task: str, preset: str, seeds: int, out, workers: int = 1, ray_address=N
     # a run of fewer seeds is part of the grid: the folder keeps the largest it has held
     manifest = {"task": task, "env_id": TASKS[task], "preset": preset,
                 "seeds": max(seeds, stored_seeds(out) or 0),
-                "protocol": dataclasses.asdict(protocol)}
+                **settings_record(task, protocol)}
     manifest_path = out / "experiment.json"
     atomic.write_text(manifest_path, json.dumps(manifest, indent=1))
     todo = [c for c in cells_for(task, protocol, seeds)
@@ -1077,16 +1132,37 @@ def awaiting_rerun(out: pathlib.Path) -> dict[str, str]:
 
 def unretried_failures(out: pathlib.Path) -> list[str]:
     """The cells whose last try failed and that no later run has stored (their tracebacks
-    are in ``out/failures``)."""
+    are in ``out/failures``): missing, or stored only as the result a rerun was to replace."""
+    def stored_since(name: str) -> bool:
+        path = pathlib.Path(out) / "cells" / f"{name}.json"
+        return path.is_file() and not superseded(read_stored(path))
+
     return sorted(p.stem for p in (pathlib.Path(out) / "failures").glob("*.txt")
-                  if not (pathlib.Path(out) / "cells" / f"{p.stem}.json").is_file())
+                  if not stored_since(p.stem))
+
+
+def outside_grid(out: pathlib.Path, task: str) -> list[str]:
+    """The stored cells of an arm, budget or seed the folder's grid (its preset, as
+    experiment.json records it, and seed count) does not have: an arm removed or renamed,
+    a budget dropped. The tables leave them out."""
+    manifest_path = pathlib.Path(out) / "experiment.json"
+    manifest = read_stored(manifest_path) if manifest_path.is_file() else {}
+    protocol = PROTOCOLS.get((task, manifest.get("preset")))
+    if protocol is None:
+        return []
+    grid = {c.name for c in cells_for(task, protocol, manifest.get("seeds") or 0)}
+    return sorted(path.stem for path in (pathlib.Path(out) / "cells").glob("*.json")
+                  if path.stem not in grid)
 
 
 def report(out: pathlib.Path, task: str) -> list[dict]:
     """Rebuild the tables and the figure from the finished cells (after each one), those to
-    be run again left out (:func:`superseded`); returns them."""
+    be run again (:func:`superseded`) or outside the grid (:func:`outside_grid`) left out;
+    returns them."""
     with _one_report_at_a_time(out):
-        stored = [read_stored(p) for p in sorted((out / "cells").glob("*.json"))]
+        left_out = set(outside_grid(out, task))
+        stored = [read_stored(p) for p in sorted((out / "cells").glob("*.json"))
+                  if p.stem not in left_out]
         results = [result for result in stored if not superseded(result)]
         write_tables(results, out)
         write_figure(results, out / "figure.png", task)

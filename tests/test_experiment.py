@@ -119,6 +119,7 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
     reused = json.loads((out / "cells" / "active-inference-plus-long-1ep-seed1.json").read_text())
     assert reused["model_from"] == "active-inference-plus-1ep-seed1"
     assert reused["model"] == source["model"] and reused["training"] == source["training"]
+    assert reused["model_sha256"] == source["model_sha256"]  # the weights it planned with
     replay = shlex.split(reused["replay"])  # the source's model, this arm's planner
     assert replay[replay.index("--K") + 1] == "4" and str(out / source["model"]) in replay
     assert replay[replay.index("--out") + 1] == "runs/replay/active-inference-plus-long-1ep-seed1"
@@ -193,9 +194,21 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
         tmp_path):
     from testbed.experiment import PROTOCOLS, Cell, _known_evaluations
 
+    from testbed.experiment import model_fingerprint
+    from training.trainer import FORMAT_VERSION
+
     protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
     (out / "cells").mkdir()
     folder = out / "models" / "active-inference-plus-100ep-seed3"
+    folder.mkdir(parents=True)
+
+    def keep(weight):  # the kept model: its weights and preference
+        torch.save({"format_version": FORMAT_VERSION, "model": {"w": torch.full((2,), weight)}},
+                   folder / "checkpoint.pt")
+        (folder / "preference.json").write_text("{}")
+        return model_fingerprint(folder)
+
+    trained_first = keep(1.0)
     scores = {"success_rate": 0.5, "mean_return": -150.0, "mean_steps": 150.0,
               "actions_sha256": "ab"}
 
@@ -213,6 +226,11 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
         "20": "active-inference-plus-long-100ep-seed3",
         "15": "active-inference-plus-select-100ep-seed3"}
     assert known["15"]["commit"] == "c0ffee" and known["15"]["actions_sha256"] == "ab"
+    store("active-inference-plus-long", model_sha256=trained_first)
+    assert "20" in _known_evaluations(out, plus, protocol, folder)
+    keep(2.0)  # the folder retrained since: its evaluations are of another model
+    assert "20" not in _known_evaluations(out, plus, protocol, folder)
+    store("active-inference-plus-long")  # a cell from before fingerprints: taken as it is
     for unusable in ({"evaluation_protocol": 1}, {"model": "models/another"},
                      {"evaluation_from": {"cell": "x", "commit": None}}):
         store("active-inference-plus-select", horizon_selection={"horizon": 15}, **unusable)
@@ -414,19 +432,20 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
 
 
 def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
-    import dataclasses
-
-    from testbed.experiment import PROTOCOLS, TASKS
+    from testbed.experiment import PROTOCOLS, TASKS, settings_record
 
     out = tmp_path / "se"
     (out / "cells").mkdir(parents=True)
-    protocol = json.loads(json.dumps(dataclasses.asdict(PROTOCOLS["mountain-car", "smoke"])))
-    edited = {**protocol, "dqn": {**protocol["dqn"], "learning_rate": 0.01}}
-    del edited["active_inference"]["active-inference"]["selection_episodes"]  # an older record
-    edited["active_inference"]["active-inference-plus"]["planner"]["samples"] = 99
+    record = settings_record("mountain-car", PROTOCOLS["mountain-car", "smoke"])
+    protocol, training = record["protocol"], record["resolved"]["training"]
+    protocol["dqn"]["learning_rate"] = 0.01
+    del protocol["active_inference"]["active-inference"]["selection_episodes"]  # an older record
+    del training["active-inference"]["model"]
+    protocol["active_inference"]["active-inference-plus"]["planner"]["samples"] = 99
+    training["active-inference-plus"]["model"]["hidden_size"] = 7  # the preset, edited
     (out / "experiment.json").write_text(json.dumps(
         {"task": "mountain-car", "env_id": TASKS["mountain-car"], "preset": "smoke",
-         "seeds": 1, "protocol": edited}))
+         "seeds": 1, **record}))
     (out / "cells" / "active-inference-1ep-seed0.json").write_text(json.dumps(
         {"agent": "active-inference"}))
     command = ["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
@@ -441,7 +460,7 @@ def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
     for args in (command, [*command, "--report"]):
         assert main(args) == 2
         err = capsys.readouterr().err
-        assert "active-inference-plus: planner.samples: 99 -> 8" in err
+        assert "active-inference-plus: planner.samples: 99 -> 8, training.model.hidden_size: 7" in err
         assert "dqn-state: learning_rate: 0.01 -> 0.001" in err
         assert "active-inference:" not in err and "delete those agents' cells" in err
     assert (out / "experiment.json").read_text() == before
@@ -655,13 +674,25 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert main([*base, "--report"]) == 0  # the folder's own seed count, not a default of 10
     assert "2 of 36 cells (6 arms x 2 budgets x 3 seeds)" in capsys.readouterr().out
     for extra in (["--agents", "dqn-state"], ["--budgets", "2"], ["--only-seeds", "0"],
-                  ["--workers", "2"], ["--ray"]):
+                  ["--workers", "2"], ["--ray"], ["--device", "cpu"], ["--quiet"]):
         assert main([*base, "--report", *extra]) == 0  # said, not silently dropped
         captured = capsys.readouterr()
         assert f"stored cell; {extra[0]} (which choose what to run) are ignored" in captured.err
         assert "2 of 36 cells" in captured.out
     assert main([*base, "--ray", "--workers", "2"]) == 2
     assert "give one of them" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # an empty shell variable, not every arm
+        main([*base, "--agents", ""])
+    assert "--agents: expected comma-separated arm names" in capsys.readouterr().err
+    for name, change in (("dqn-gone-2ep-seed0", {"agent": "dqn-gone"}),  # an arm removed
+                         ("dqn-state-5ep-seed0", {"budget": 5})):  # a budget dropped
+        (out / "cells" / f"{name}.json").write_text(json.dumps({**cell, **change}))
+    assert main([*base, "--report"]) == 0
+    printed = capsys.readouterr().out
+    assert ("2 cells left out: outside the mountain-car smoke grid (an arm, budget or seed it no "
+            "longer has): dqn-gone-2ep-seed0, dqn-state-5ep-seed0") in printed
+    assert "2 of 36 cells" in printed and "dqn-gone" not in (out / "results.md").read_text()
+    assert len(json.loads((out / "results.json").read_text())["cells"]) == 2
 
 
 def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypatch, capsys):
@@ -713,6 +744,30 @@ def test_a_cell_records_what_produced_it():
     if checkout.returncode == 0:  # run from a git checkout, as CI is
         assert provenance["commit"] == checkout.stdout.strip()
         assert isinstance(provenance["uncommitted_changes"], bool)
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="needs a machine without CUDA")
+def test_cuda_on_a_local_ray_instance_is_refused_on_a_machine_without_it(tmp_path, capsys):
+    out = tmp_path / "se"
+    assert main(["experiment", "sample-efficiency", "--task", "mountain-car", "--seeds", "1",
+                 "--agents", "active-inference", "--budgets", "1", "--ray", "--device", "cuda",
+                 "--out", str(out)]) == 2  # not left pending for a GPU no node has
+    assert "--device cuda: torch" in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_a_failed_rerun_of_a_superseded_cell_is_reported_as_failed(tmp_path):
+    from testbed.experiment import EPISODE_EPSILON, unretried_failures
+
+    (tmp_path / "cells").mkdir()
+    (tmp_path / "failures").mkdir()
+    cell = {"task": "racing", "agent": "dqn-cnn", "budget": 10, "seed": 0}
+    (tmp_path / "cells" / "dqn-cnn-10ep-seed0.json").write_text(json.dumps(cell))  # old schedule
+    (tmp_path / "failures" / "dqn-cnn-10ep-seed0.txt").write_text("Traceback ...")
+    assert unretried_failures(tmp_path) == ["dqn-cnn-10ep-seed0"]
+    (tmp_path / "cells" / "dqn-cnn-10ep-seed0.json").write_text(json.dumps(
+        {**cell, "exploration": EPISODE_EPSILON}))  # stored by a later run after all
+    assert unretried_failures(tmp_path) == []
 
 
 def test_uncommitted_changes_are_those_of_the_code_not_of_results(tmp_path):
@@ -1039,8 +1094,11 @@ def test_a_cell_interrupted_while_stored_leaves_the_stored_one_as_it_was(tmp_pat
                                                                          failing_write):
     import base64
 
+    import io
+
     from testbed import atomic
     from testbed.experiment import KEPT_MODEL_FILES, store_cell
+    from training.trainer import FORMAT_VERSION
 
     (tmp_path / "cells").mkdir()
     path = tmp_path / "cells" / "active-inference-10ep-seed0.json"
@@ -1049,8 +1107,12 @@ def test_a_cell_interrupted_while_stored_leaves_the_stored_one_as_it_was(tmp_pat
               "evaluation_protocol": 2}
     before = json.dumps(result)
     path.write_text(before)
+    files = {name: name.encode() for name in KEPT_MODEL_FILES}
+    checkpoint = io.BytesIO()  # one the cell's fingerprint can read
+    torch.save({"format_version": FORMAT_VERSION, "model": {"w": torch.zeros(2)}}, checkpoint)
+    files["checkpoint.pt"] = checkpoint.getvalue()
     result |= {"success_rate": 1.0, "model_files": {
-        name: base64.b64encode(name.encode()).decode() for name in KEPT_MODEL_FILES}}
+        name: base64.b64encode(data).decode() for name, data in files.items()}}
     publish, writes = atomic.publish, []
 
     def fails_on_one_write(temporary, target):
