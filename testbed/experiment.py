@@ -734,7 +734,7 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
     for name, other in sorted(protocol.active_inference.items()):
         stored = _stored(out, Cell(cell.task, name, cell.budget, cell.seed))
         if (name == cell.agent or stored is None or stored.get("model") != model
-                # the folder retrained since (cells before 2026-12-20 did not record it)
+                # the folder retrained since (a cell stored before fingerprints lacks one)
                 or stored.get("model_sha256", fingerprint) != fingerprint
                 or evaluated_before_resets(stored) or "evaluation_from" in stored
                 or not all(key in stored for key in EVALUATION_SCORES)):
