@@ -1011,7 +1011,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_argument("--steps", type=_positive, help="optimiser steps (default: the preset's)")
     sub.add_argument("--minutes", type=_positive_float, help="stop after this many minutes")
     sub.add_argument("--seed", type=int, default=0)
-    sub.add_argument("--learning-rate", type=float, help="override the preset's Adam rate")
+    sub.add_argument("--learning-rate", type=_finite(0.0, above=True),
+                     help="override the preset's Adam rate")
     sub.add_argument("--batch-size", type=_positive, help="override the preset's batch")
     sub.add_argument("--sequence-length", type=_positive, help="override the preset's length")
     sub.add_argument("--rrd", type=_rrd_path,

@@ -1,8 +1,8 @@
 """The sequence loader: random subsequences of a Minari dataset as aligned (a_{t-1}, o_t) pairs.
 
 Minari reads whole episodes, so the first use decodes the dataset once, episode by
-episode, into memory-mapped arrays in a cache folder keyed by the dataset's
-fingerprint; after that a 15-step sample reads 15 frames. The action before the
+episode, into memory-mapped arrays in a cache folder keyed by the dataset's metadata and
+its data files (size and modification time); after that a 15-step sample reads 15 frames. The action before the
 first observation of an episode is a zero vector, as in the paper (figure 3).
 Discrete actions become one-hot vectors.
 
@@ -34,6 +34,21 @@ def dataset_fingerprint(directory) -> str:
     if not path.is_file():
         raise FileNotFoundError(f"{directory} is not a dataset: no metadata.json")
     return hashlib.sha256(path.read_bytes()).hexdigest()[:16]
+
+
+def cache_key(directory) -> str:
+    """The metadata and every data file's size and modification time, hashed: a dataset
+    rewritten with the same metadata (regenerated after a change to a task) gets a new
+    cache instead of the frames decoded from the old one."""
+    directory = pathlib.Path(directory)
+    digest = hashlib.sha256(dataset_fingerprint(directory).encode())
+    files = sorted(path for path in directory.rglob("main_data.*")
+                   if "staging" not in path.relative_to(directory).parts)
+    for path in files:
+        stat = path.stat()
+        digest.update(f"\0{path.relative_to(directory)}\0{stat.st_size}\0{stat.st_mtime_ns}"
+                      .encode())
+    return digest.hexdigest()[:16]
 
 
 def action_vector_size(space: gym.Space) -> int:
@@ -145,7 +160,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         self.observation_space = dataset.observation_space
         self.action_space = dataset.action_space
         cache = (pathlib.Path(cache_root or default_cache_root())
-                 / f"{self.fingerprint}-{CACHE_VERSION}")
+                 / f"{cache_key(self.directory)}-{CACHE_VERSION}")
         if not (cache / "episode_lengths.npy").is_file():
             _build_cache(self.directory, cache)
         self.cache = cache

@@ -23,7 +23,7 @@ import torch
 from testbed import atomic  # stdlib only, as testbed.faults
 from testbed.faults import fault_point
 from training import LR_SCHEDULES
-from training.data import SequenceDataset
+from training.data import SequenceDataset, dataset_fingerprint
 from training.devices import resolve_device
 from training.model import (
     LossOptions,
@@ -62,9 +62,24 @@ class TrainConfig:
     clip_grad_norm: float = 0.0  # rescale gradients whose global norm exceeds this (0: off)
 
     def __post_init__(self):
-        if not (self.clip_grad_norm >= 0 and math.isfinite(self.clip_grad_norm)):
-            raise ValueError(f"clip_grad_norm must be a finite number >= 0 (0: off), got "
-                             f"{self.clip_grad_norm!r}")
+        self.validate()
+
+    def validate(self) -> None:
+        """Refuse settings no run can use (also after fields were set one by one)."""
+        for name in ("batch_size", "sequence_length", "steps", "log_every", "checkpoint_every"):
+            _check_int(name, getattr(self, name), 1)
+        for name in ("snapshot_every", "absorbing", "overshooting"):
+            _check_int(name, getattr(self, name), 0)
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"learning_rate must be a finite number > 0, got "
+                             f"{self.learning_rate!r}")
+        if self.minutes is not None and not (math.isfinite(self.minutes) and self.minutes >= 0):
+            raise ValueError(f"minutes must be a finite number >= 0 or None, got "
+                             f"{self.minutes!r}")
+        for name in ("free_nats", "kl_weight", "overshooting_weight", "clip_grad_norm"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
                              f"got {self.lr_schedule!r}")
@@ -79,6 +94,11 @@ class TrainConfig:
             return self.learning_rate * 0.5 * (1 + math.cos(math.pi * min(step, self.steps)
                                                            / self.steps))
         return self.learning_rate
+
+
+def _check_int(name: str, value, low: int) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
 
 
 # ----- presets ------------------------------------------------------------------------------------
@@ -163,7 +183,8 @@ def preset(name: str, observation_space: gym.Space,
 
 
 # ----- checkpoints --------------------------------------------------------------------------------
-def _space_signature(dataset: SequenceDataset) -> dict:
+def _space_signature(dataset) -> dict:
+    """What a checkpoint's spaces must match: of a SequenceDataset or a MinariDataset."""
     return {
         "observation_shape": list(dataset.observation_space.shape),
         "observation_dtype": str(dataset.observation_space.dtype),
@@ -255,17 +276,29 @@ def train(
 
     ``logger(step, metrics, model)`` is called at every logged step (``log_every``);
     ``device`` is a :mod:`training.devices` name (default ``auto``)."""
+    train_config.validate()
     device = resolve_device(device)
     run_dir = pathlib.Path(run_dir)
-    dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root,
-                              absorbing=train_config.absorbing)
-    if len(dataset) == 0:
-        raise ValueError(f"{data_dir} holds no sequences of length {train_config.sequence_length}")
     checkpoint_path = run_dir / CHECKPOINT
     if checkpoint_path.exists() and not resume:
         raise CheckpointError(
             f"{run_dir} already holds a run; pass --resume to continue it or choose another --out"
         )
+    payload = None
+    if resume and checkpoint_path.exists():  # checked before the dataset is decoded
+        import minari
+
+        payload = load_checkpoint(checkpoint_path)
+        signature = json.dumps(_space_signature(minari.MinariDataset(data_dir)), sort_keys=True)
+        if payload["spaces"] != signature:
+            raise CheckpointError(
+                f"{checkpoint_path} was trained on other spaces: {payload['spaces']} vs {signature}"
+            )
+        _check_resumable(payload, dataset_fingerprint(data_dir), model_config, train_config)
+    dataset = SequenceDataset(data_dir, train_config.sequence_length, cache_root=cache_root,
+                              absorbing=train_config.absorbing)
+    if len(dataset) == 0:
+        raise ValueError(f"{data_dir} holds no sequences of length {train_config.sequence_length}")
     run_dir.mkdir(parents=True, exist_ok=True)
     torch.manual_seed(train_config.seed)
     model = StateSpaceModel(dataset.observation_space, dataset.action_space, model_config)
@@ -276,31 +309,18 @@ def train(
     sampler = torch.Generator().manual_seed(train_config.seed)
     step = 0
     signature = json.dumps(_space_signature(dataset), sort_keys=True)
-    if resume and checkpoint_path.exists():
-        payload = load_checkpoint(checkpoint_path)
-        if payload["spaces"] != signature:
-            raise CheckpointError(
-                f"{checkpoint_path} was trained on other spaces: {payload['spaces']} vs {signature}"
-            )
-        if payload["dataset_fingerprint"] != dataset.fingerprint:
-            raise CheckpointError(
-                f"{checkpoint_path} was trained on dataset "
-                f"{payload['dataset_fingerprint']}, not {dataset.fingerprint}"
-            )
-        # read through ModelConfig, so fields added since the run was saved take their defaults
-        saved_model = ModelConfig.from_json(json.loads(payload["model_config"]))
-        if _as_json(saved_model) != _as_json(model_config):
-            raise CheckpointError(
-                "--resume must use the model configuration of the run "
-                f"(saved: {payload['model_config']})"
-            )
-        _check_resumed_settings(json.loads(payload["train_config"]), train_config)
+    if payload is not None:
         model.load_state_dict(payload["model"])
         optimiser.load_state_dict(payload["optimiser"])
         sampler.set_state(payload["sampler_rng"])
         torch.set_rng_state(payload["torch_rng"])
+        if "cuda_rng" in payload and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(payload["cuda_rng"])
         step = int(payload["step"])
-        _truncate_metrics(run_dir / METRICS, step)
+    # what an attempt killed after its last checkpoint (or before its first) logged or kept
+    # beyond ``step`` is dropped: this run logs and keeps it again
+    _truncate_metrics(run_dir / METRICS, step)
+    _drop_snapshots_after(run_dir / "snapshots", step)
     atomic.write_text(
         run_dir / "config.json",
         json.dumps(
@@ -327,6 +347,9 @@ def train(
                 "optimiser": optimiser.state_dict(),
                 "sampler_rng": sampler.get_state(),
                 "torch_rng": torch.get_rng_state(),
+                # the reparameterisation noise of a GPU run comes from the CUDA generators
+                **({"cuda_rng": torch.cuda.get_rng_state_all()}
+                   if torch.device(device).type == "cuda" else {}),
                 "model_config": _as_json(model_config),
                 "train_config": json.dumps(train_config.to_json(), sort_keys=True),
                 "dataset_fingerprint": dataset.fingerprint,
@@ -334,6 +357,9 @@ def train(
             },
         )
 
+    if (train_config.snapshot_every and step and step % train_config.snapshot_every == 0
+            and not _snapshot_path(run_dir, step).exists()):
+        _snapshot(checkpoint_path, run_dir, step)  # killed between the checkpoint and its copy
     bar = None
     if progress:
         from tqdm import tqdm
@@ -390,18 +416,33 @@ def train(
         if step % train_config.checkpoint_every == 0:
             checkpoint()
         if train_config.snapshot_every and step % train_config.snapshot_every == 0:
-            (run_dir / "snapshots").mkdir(exist_ok=True)
             checkpoint()
-            with atomic.replacing(run_dir / "snapshots" / f"step-{step:08d}.pt") as temporary:
-                shutil.copyfile(checkpoint_path, temporary)
+            _snapshot(checkpoint_path, run_dir, step)
     checkpoint()
     if bar:
         bar.close()
     return {"step": step, **last}
 
 
+def _snapshot_path(run_dir: pathlib.Path, step: int) -> pathlib.Path:
+    return run_dir / "snapshots" / f"step-{step:08d}.pt"
+
+
+def _snapshot(checkpoint_path: pathlib.Path, run_dir: pathlib.Path, step: int) -> None:
+    (run_dir / "snapshots").mkdir(exist_ok=True)
+    with atomic.replacing(_snapshot_path(run_dir, step)) as temporary:
+        shutil.copyfile(checkpoint_path, temporary)
+
+
+def _drop_snapshots_after(folder: pathlib.Path, step: int) -> None:
+    for path in folder.glob("step-*.pt"):
+        if path.stem[len("step-"):].isdigit() and int(path.stem[len("step-"):]) > step:
+            path.unlink()
+
+
 def _truncate_metrics(path: pathlib.Path, step: int) -> None:
-    """Drop lines logged after the checkpoint: the resumed run logs them again."""
+    """Drop lines logged after the checkpoint (or, from step 0, every line): the run logs
+    them again."""
     if not path.exists():
         return
     kept = [
@@ -418,13 +459,33 @@ def _as_json(config: ModelConfig) -> str:
 RESUMABLE_SETTINGS = ("steps", "minutes", "log_every", "checkpoint_every", "snapshot_every")
 
 
+def _check_resumable(payload: dict, fingerprint: str, model_config: ModelConfig,
+                     train_config: TrainConfig) -> None:
+    """Refuse to resume a checkpoint on another dataset, model or training settings."""
+    if payload["dataset_fingerprint"] != fingerprint:
+        raise CheckpointError(
+            f"the checkpoint was trained on dataset {payload['dataset_fingerprint']}, "
+            f"not {fingerprint}"
+        )
+    # read through ModelConfig, so fields added since the run was saved take their defaults
+    saved_model = ModelConfig.from_json(json.loads(payload["model_config"]))
+    if _as_json(saved_model) != _as_json(model_config):
+        raise CheckpointError(
+            "--resume must use the model configuration of the run "
+            f"(saved: {payload['model_config']})"
+        )
+    _check_resumed_settings(json.loads(payload["train_config"]), train_config)
+
+
 def _check_resumed_settings(saved: dict, train_config: TrainConfig) -> None:
     """Refuse a resume whose training settings differ from the run's, bar its length and
-    logging: anything else would give weights no uninterrupted run gives."""
-    fixed = set(saved) - set(RESUMABLE_SETTINGS)
+    logging: anything else would give weights no uninterrupted run gives. A setting added
+    since the run was saved is compared with its default, which the run had."""
+    current = train_config.to_json()
+    saved = {**TrainConfig().to_json(), **saved}
+    fixed = set(current) - set(RESUMABLE_SETTINGS)
     if train_config.lr_schedule == "cosine":
         fixed.add("steps")  # the schedule anneals over ``steps``: a new length changes each rate
-    current = train_config.to_json()
     changed = sorted(k for k in fixed if saved.get(k) != current.get(k))
     if changed:
         raise CheckpointError(

@@ -217,3 +217,26 @@ def test_a_long_agent_run_does_not_slow_down():
             agent.reset()
     first, last = sorted(timings[:200])[100], sorted(timings[-200:])[100]
     assert last < 1.5 * first
+
+
+def test_a_run_killed_before_its_first_checkpoint_starts_its_log_afresh(dataset, tmp_path):
+    """No checkpoint: the rerun starts at step 0, so the log of the killed attempt goes."""
+    run = tmp_path / "run"
+    common = ["train", "testbed/MountainCar-v1", "--data", str(dataset), "--preset", "debug",
+              "--out", str(run)]
+    assert _cli(*common, fault="train-step:15").returncode == -9  # logged step 10, no checkpoint
+    assert not (run / "checkpoint.pt").exists() and (run / "metrics.jsonl").read_text()
+    assert _cli(*common).returncode == 0
+    steps = [json.loads(line)["step"] for line in (run / "metrics.jsonl").read_text().splitlines()]
+    assert steps == [10, 20, 30, 40, 50]
+
+
+def test_a_snapshot_lost_to_a_kill_is_written_on_resume(dataset, tmp_path):
+    run = tmp_path / "run"
+    common = ["train", "testbed/MountainCar-v1", "--data", str(dataset), "--preset", "debug",
+              "--out", str(run), "--snapshot-every", "20"]
+    assert _cli(*common, fault="train-step:30").returncode == -9
+    (run / "snapshots" / "step-00000020.pt").unlink()  # as a kill between checkpoint and copy
+    assert _cli(*common, "--resume").returncode == 0
+    assert sorted(p.name for p in (run / "snapshots").iterdir()) == [
+        "step-00000020.pt", "step-00000040.pt"]

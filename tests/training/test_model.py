@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import shutil
 
 import gymnasium as gym
 import numpy as np
@@ -12,7 +13,7 @@ from torch import distributions as D
 
 from training.data import SequenceDataset
 from training.model import Gaussian, ModelConfig, StateSpaceModel, free_energy, kl_divergence
-from training.trainer import CheckpointError, load_model, preset, train
+from training.trainer import CheckpointError, TrainConfig, load_model, preset, train
 
 
 def test_analytic_kl_and_log_prob_match_torch_distributions():
@@ -161,6 +162,65 @@ def test_a_run_saved_before_a_model_field_existed_resumes(vector_dataset, tmp_pa
     with pytest.raises(CheckpointError, match="model configuration of the run"):
         train(vector_dataset, run, dataclasses.replace(model_config, state_size=5),
               dataclasses.replace(train_config, steps=30), cache_root=tmp_path, resume=True)
+
+
+def test_a_training_setting_added_since_a_run_was_saved_is_held_to_its_default(
+        vector_dataset, tmp_path):
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 10
+    run = tmp_path / "run"
+    train(vector_dataset, run, model_config, train_config, cache_root=tmp_path)
+    payload = torch.load(run / "checkpoint.pt", weights_only=True)
+    older = json.loads(payload["train_config"])
+    del older["clip_grad_norm"]  # as a run saved before the field existed
+    payload["train_config"] = json.dumps(older, sort_keys=True)
+    torch.save(payload, run / "checkpoint.pt")
+    with pytest.raises(CheckpointError, match="clip_grad_norm was 0.0, now 1.0"):
+        train(vector_dataset, run, model_config,
+              dataclasses.replace(train_config, steps=20, clip_grad_norm=1.0),
+              cache_root=tmp_path, resume=True)
+    assert train(vector_dataset, run, model_config, dataclasses.replace(train_config, steps=20),
+                 cache_root=tmp_path, resume=True)["step"] == 20
+
+
+def test_a_resume_on_another_dataset_is_refused_before_it_is_decoded(
+        vector_dataset, image_dataset, tmp_path, monkeypatch):
+    from training import trainer
+
+    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    train_config.steps = 10
+    train(vector_dataset, tmp_path / "run", model_config, train_config, cache_root=tmp_path)
+    shutil.copytree(vector_dataset, tmp_path / "other")
+    metadata = tmp_path / "other" / "metadata.json"
+    metadata.write_text(json.dumps({**json.loads(metadata.read_text()), "note": "another"}))
+
+    def decoded(*args, **kwargs):
+        raise AssertionError("the dataset was decoded before the resume was refused")
+
+    monkeypatch.setattr(trainer, "SequenceDataset", decoded)
+    with pytest.raises(CheckpointError, match="trained on dataset"):
+        train(tmp_path / "other", tmp_path / "run", model_config,
+              dataclasses.replace(train_config, steps=20), cache_root=tmp_path, resume=True)
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"learning_rate": math.inf}, "learning_rate must be a finite number > 0"),
+    ({"learning_rate": 0.0}, "learning_rate must be a finite number > 0"),
+    ({"checkpoint_every": 0}, "checkpoint_every must be an integer >= 1"),
+    ({"batch_size": 2.5}, "batch_size must be an integer >= 1"),
+    ({"snapshot_every": -1}, "snapshot_every must be an integer >= 0"),
+    ({"minutes": math.nan}, "minutes must be a finite number >= 0"),
+])
+def test_unusable_training_settings_are_refused_before_any_work(change, message, tmp_path):
+    _, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    with pytest.raises(ValueError, match=message):
+        TrainConfig(**{**train_config.to_json(), **change})
+    for name, value in change.items():  # set one by one, as the CLI does
+        setattr(train_config, name, value)
+    model_config, _ = preset("debug", gym.spaces.Box(-1, 1, (1,)))
+    with pytest.raises(ValueError, match=message):
+        train(tmp_path / "no-such-dataset", tmp_path / "run", model_config, train_config)
+    assert not (tmp_path / "run").exists()
 
 
 def test_a_head_read_straight_from_the_lstm_takes_its_width(tmp_path):

@@ -18,9 +18,12 @@ LENGTHS = (7, 3, 10)  # steps per episode; the second is shorter than the window
 def synthetic(tmp_path_factory):
     """o_t = 100 * episode + t, a_t = t % 3 (Discrete(3)); the last episode hits its time
     limit, the others terminate."""
+    return write_synthetic(tmp_path_factory.mktemp("synthetic"))
+
+
+def write_synthetic(directory, offset: float = 0.0):
     import minari
 
-    directory = tmp_path_factory.mktemp("synthetic")
     storage = MinariStorage.new(
         directory,
         gym.spaces.Box(-1e6, 1e6, (1,), np.float32),
@@ -32,7 +35,7 @@ def synthetic(tmp_path_factory):
         storage.update_episodes(
             [
                 EpisodeBuffer(
-                    observations=(100 * episode + t)[:, None],
+                    observations=(offset + 100 * episode + t)[:, None],
                     actions=np.arange(steps) % 3,
                     rewards=[0.0] * steps,
                     terminations=[False] * (steps - 1) + [episode < 2],
@@ -78,7 +81,23 @@ def test_cache_is_built_once_and_keyed_by_fingerprint(synthetic, tmp_path):
     second = SequenceDataset(synthetic, 2, cache_root=tmp_path)
     assert second.cache == first.cache
     assert (second.cache / "observations.npy").stat().st_mtime_ns == built
-    assert [p.name for p in tmp_path.iterdir()] == [f"{first.fingerprint}-v2"]
+    assert len(list(tmp_path.iterdir())) == 1
+
+
+def test_a_dataset_rewritten_with_the_same_metadata_is_decoded_again(tmp_path):
+    """Regenerated after a change to a task, a dataset's metadata can be byte for byte the
+    old one's: the cache must not serve the old frames."""
+    import shutil
+
+    directory = tmp_path / "data"
+    write_synthetic(directory)
+    old = SequenceDataset(directory, 2, cache_root=tmp_path / "cache")
+    assert old[0]["observations"][0, 0] == 0
+    shutil.rmtree(directory)
+    write_synthetic(directory, offset=0.5)
+    new = SequenceDataset(directory, 2, cache_root=tmp_path / "cache")
+    assert new.fingerprint == old.fingerprint  # the metadata alone cannot tell them apart
+    assert new[0]["observations"][0, 0] == 0.5
 
 
 def test_bad_length_is_refused(synthetic, tmp_path):
