@@ -17,6 +17,7 @@ import numbers
 from typing import Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 from dm_control import mjcf
 
@@ -220,6 +221,10 @@ class WarehousePhysics(GroundVehiclePhysics):
 
     def __init__(self, model):
         super().__init__(model)
+        # Racks, clutter and walls are world geoms moved per layout from where they were
+        # compiled, 50 m under the floor; the mid-phase's bounding-volume tree of the world
+        # body is built at compile time, so it would prune every robot-rack pair as far apart.
+        model.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_MIDPHASE
         self.wheels = [self.id("actuator", f"robot/{side}_wheel") for side in ("left", "right")]
         self.wheel_dofs = [model.jnt_dofadr[self.id("joint", f"robot/{side}_wheel")]
                            for side in ("left", "right")]
@@ -440,7 +445,7 @@ class WarehouseEnv(MujocoEnv):
         physics.forward()
 
     def expert_action(self, noise: float = 0.0, rng: np.random.Generator | None = None):
-        """Drive along the nearest aisle's centre at 0.5 m/s; turn round in place at its ends.
+        """Drive along the nearest aisle's centre at 0.5 m/s; turn round past its ends.
 
         Privileged (reads the true pose). ``noise`` adds Gaussian noise of that std (in
         m/s and rad/s) from ``rng`` (default: the env's own seeded generator).
@@ -448,7 +453,11 @@ class WarehouseEnv(MujocoEnv):
         x, y, yaw = self.physics.pose()
         layout = self.layout
         centre = float(layout.aisle_y[int(np.argmin(np.abs(layout.aisle_y - y)))])
-        if x * self._expert_direction > layout.half_length - 0.3:
+        # turn round in the cross aisle, clear of the rack ends (a discrete turn sweeps 0.6 m
+        # sideways), short of the pallets along the end walls
+        cross_aisle = layout.walls[1] - layout.half_length
+        turn_at = layout.half_length + max(-0.3, min(0.7, cross_aisle - 1.8))
+        if x * self._expert_direction > turn_at:
             self._expert_direction = -self._expert_direction
         direction = self._expert_direction
         heading = 0.0 if direction > 0 else math.pi

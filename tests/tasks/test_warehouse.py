@@ -76,8 +76,46 @@ def test_demonstrator_keeps_to_the_aisle_centre_and_never_collides(seed):
             offsets.append(info["aisle_offset"])
         physics = env.unwrapped.physics
         assert not physics.has_external_forces()  # only the wheels move the robot
-    assert len(offsets) > 800
+    assert len(offsets) > 700  # the rest in the cross aisles, turning round
     assert np.sqrt(np.mean(np.square(offsets))) < 0.15
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_driving_across_the_aisles_meets_a_rack_and_is_stopped_by_it(seed):
+    """Racks, clutter and walls are moved per layout after compiling: they must still collide."""
+    env = WarehouseEnv("state", reward="centred")
+    env.reset(seed=seed)
+    for _ in range(40):  # turn to face +y, across the racks
+        yaw = env.physics.pose()[2]
+        error = np.remainder(np.pi / 2 - yaw + np.pi, 2 * np.pi) - np.pi
+        env.step(np.array([0.0, np.clip(3 * error, -MAX_ANGULAR, MAX_ANGULAR)], np.float32))
+    start_y, hit = env.physics.pose()[1], False
+    for _ in range(150):
+        _, reward, _, _, info = env.step(np.array([0.8, 0.0], np.float32))
+        if info["collisions"]:
+            hit = True
+            assert reward < 0  # the centred reward's penalty
+    above = [y for y in env.layout.row_y if y > start_y]
+    assert hit
+    # stopped at the first rack row ahead, not driven through it or out of the hall
+    assert info["y"] < min(above) - RACK_DEPTH / 2
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_the_demonstrator_with_random_actions_turns_round_clear_of_the_racks(seed):
+    """``generate --policy expert --noise 0.2`` on the discrete actions, which all drive
+    forward: a turn started beside a rack end swept into it and pinned the robot there."""
+    env = gym.make("testbed/WarehouseDiscrete-v0", obs_mode="state")
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    turns = 0
+    for _ in range(1000):
+        direction = env.unwrapped._expert_direction
+        action = int(rng.integers(3)) if rng.random() < 0.2 else tasks.expert_action(env)
+        _, _, _, _, info = env.step(action)
+        assert info["collisions"] == 0
+        turns += env.unwrapped._expert_direction != direction
+    assert turns >= 3  # up and down the aisles, not stuck
 
 
 def test_push_moves_the_robot_and_the_demonstrator_recovers():
