@@ -218,6 +218,9 @@ class MountainCarEnv(MujocoEnv):
             raise ValueError(f"position_noise must be a finite number >= 0, got {position_noise!r}")
         self.initial_position_range = _interval(initial_position_range, "initial_position_range",
                                                 (MIN_POSITION, GOAL_POSITION))
+        if self.initial_position_range[1] >= GOAL_POSITION:
+            raise ValueError(f"initial_position_range must end short of the flag at "
+                             f"{GOAL_POSITION}, got {initial_position_range!r}")
         self.initial_velocity_range = _interval(initial_velocity_range, "initial_velocity_range",
                                                 (-MAX_START_SPEED, MAX_START_SPEED))
         self.continuous = bool(continuous)
@@ -246,14 +249,17 @@ class MountainCarEnv(MujocoEnv):
         return np.array([position, self.physics.car_velocity()], dtype=np.float32)
 
     def _task_check_options(self, options):
-        for name, bounds in (("position", (MIN_POSITION, GOAL_POSITION)),
-                             ("velocity", (-MAX_START_SPEED, MAX_START_SPEED))):
+        # a start at the flag would be a success before the first step: the goal is left open
+        for name, bounds, closing in (("position", (MIN_POSITION, GOAL_POSITION), ")"),
+                                      ("velocity", (-MAX_START_SPEED, MAX_START_SPEED), "]")):
             if name in options:
                 value = options[name]
-                if isinstance(value, bool) or not isinstance(value, numbers.Real) \
-                        or not bounds[0] <= value <= bounds[1]:  # NaN fails this too
+                inside = (isinstance(value, numbers.Real) and not isinstance(value, bool)
+                          and bounds[0] <= value <= bounds[1]  # NaN fails this too
+                          and (closing == "]" or value < bounds[1]))
+                if not inside:
                     raise ValueError(f"reset option {name} must be a number in "
-                                     f"[{bounds[0]}, {bounds[1]}], got {value!r}")
+                                     f"[{bounds[0]}, {bounds[1]}{closing}, got {value!r}")
 
     def _task_reset(self, options):
         low, high = self.initial_position_range

@@ -20,7 +20,7 @@ import mujoco
 import numpy as np
 from dm_control import mjcf
 
-from tasks.tracks import Track, TrackConfig, generate_track
+from tasks.tracks import Track, TrackConfig, check_fields, generate_track
 from testbed.assets import asset_path
 from testbed.env import PIXELS, MujocoEnv, settings
 from testbed.physics import GroundVehiclePhysics, load_mjcf
@@ -40,6 +40,7 @@ _ROAD_MESHES = {"road_light": "road", "road_dark": "road_dark", "kerb_red": "ker
 _BRAKE_BIAS = np.array([1.0, 1.0, 0.4, 0.4])  # front-heavy, as in real cars: locked rear
 # wheels spin the car
 _HIDDEN_Z = -5.0  # unused mesh quads collapse to a point under the grass
+MAX_STEER_JOINT = math.radians(26)  # the steering hinges' range in assets/racing/car.xml
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +55,14 @@ class CarConfig:
     brake_damping: float = 0.6  # N m s / rad on each wheel at full brake
     max_tiles: int = 400  # mesh capacity: tracks have about 250
 
+    def __post_init__(self):
+        check_fields(self, positive=("max_steer", "drive_torque"),
+                     non_negative=("wheel_damping", "grass_damping", "brake_damping"),
+                     counts={"frame_skip": 1, "max_tiles": 8})
+        if self.max_steer > MAX_STEER_JOINT:
+            raise ValueError(f"CarConfig.max_steer must be at most {MAX_STEER_JOINT:.4f} rad, "
+                             f"the steering joints' range (26 degrees); got {self.max_steer!r}")
+
 
 def build_scene(car: CarConfig, track: TrackConfig) -> mjcf.RootElement:
     """The arena, the car, and road meshes with room for ``max_tiles`` tiles."""
@@ -61,6 +70,8 @@ def build_scene(car: CarConfig, track: TrackConfig) -> mjcf.RootElement:
     vehicle = load_mjcf(asset_path("racing/car.xml"))
     for name in ("drive_left", "drive_right"):
         vehicle.find("actuator", name).ctrlrange = [0.0, car.drive_torque]
+    for name in ("steer_left", "steer_right"):
+        vehicle.find("actuator", name).ctrlrange = [-car.max_steer, car.max_steer]
     size = track.playfield + 5.0
     # the third size is the spacing of the grid MuJoCo draws the plane with: coarse is fast
     arena.find("geom", "grass").size = [size, size, 10.0]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import math
+import numbers
 
 import numpy as np
 
@@ -32,6 +33,34 @@ class TrackConfig:
     harmonics: int = 5  # Fourier components kept when smoothing the checkpoint polygon
     kerb_turn_rate: float = 0.06  # rad per metre of centreline above which a kerb is drawn
     max_attempts: int = 100
+
+    def __post_init__(self):
+        check_fields(self, positive=("radius", "half_width", "tile_length", "playfield",
+                                     "min_corner_radius"),
+                     non_negative=("kerb_width", "kerb_turn_rate"),
+                     counts={"checkpoints": 3, "harmonics": 1, "max_attempts": 1})
+        if not 0 < self.inner_radius_fraction <= 1:
+            raise ValueError(f"TrackConfig.inner_radius_fraction must be in (0, 1], got "
+                             f"{self.inner_radius_fraction!r}")
+        if self.radius + self.half_width >= self.playfield:
+            raise ValueError(f"TrackConfig: a track of radius {self.radius} m and half width "
+                             f"{self.half_width} m does not fit the {self.playfield} m playfield")
+
+
+def check_fields(config, *, positive=(), non_negative=(), counts=None) -> None:
+    """Refuse a dataclass of settings whose numbers are of the wrong kind or range, naming
+    the field: finite numbers > 0 (``positive``) or >= 0, integers >= a least value."""
+    kind = type(config).__name__
+    for names, low, word in ((positive, 0.0, ">"), (non_negative, 0.0, ">=")):
+        for name in names:
+            value = getattr(config, name)
+            if (isinstance(value, bool) or not isinstance(value, numbers.Real)
+                    or not math.isfinite(value) or (value <= low if word == ">" else value < low)):
+                raise ValueError(f"{kind}.{name} must be a finite number {word} 0, got {value!r}")
+    for name, least in (counts or {}).items():
+        value = getattr(config, name)
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < least:
+            raise ValueError(f"{kind}.{name} must be an integer >= {least}, got {value!r}")
 
 
 class TrackGenerationError(RuntimeError):

@@ -28,6 +28,7 @@ from testbed.physics import GroundVehiclePhysics, load_mjcf
 MODULE_LENGTH, RACK_DEPTH, RACK_HEIGHT = 2.0, 0.8, 2.0  # metres
 MAX_ROWS, MAX_MODULES, MAX_CLUTTER = 6, 6, 6
 WHEEL_RADIUS, HALF_TRACK = 0.06, 0.215
+ROBOT_RADIUS = 0.36  # m: the base's footprint, for drivable layouts
 MAX_LINEAR, MAX_ANGULAR = 0.8, 1.5  # m/s, rad/s (a youBot base tops out near 0.8 m/s)
 #: The paper's three base policies as (linear, angular): straight, turn left, turn right.
 PAPER_ACTIONS = np.array([[0.5, 0.0], [0.25, 0.8], [0.25, -0.8]], np.float32)
@@ -68,9 +69,11 @@ class LayoutRanges:
             if not least <= low <= high <= most:
                 raise ValueError(f"layout {name} must be (low, high) with {least} <= low <= "
                                  f"high <= {most} (the scene's pool), got {(low, high)}")
-        if not 0 < self.aisle_width[0] <= self.aisle_width[1]:
-            raise ValueError(f"layout aisle_width must be (low, high) metres with 0 < low <= "
-                             f"high, got {self.aisle_width}")
+        narrowest = 2 * ROBOT_RADIUS + 0.4  # as layout_problems: the robot and a box beside it
+        if not narrowest <= self.aisle_width[0] <= self.aisle_width[1]:
+            raise ValueError(f"layout aisle_width must be (low, high) metres with "
+                             f"{narrowest:.2f} <= low <= high (narrower aisles are no layout the "
+                             f"robot can drive), got {self.aisle_width}")
         if self.cross_aisle < 0:
             raise ValueError(f"layout cross_aisle must be >= 0 metres, got {self.cross_aisle}")
 
@@ -125,7 +128,7 @@ def draw_layout(rng: np.random.Generator, ranges: LayoutRanges = LayoutRanges())
     return Layout(aisles, modules, width, row_y, half_length, walls, np.array(clutter))
 
 
-def layout_problems(layout: Layout, robot_radius: float = 0.36) -> list[str]:
+def layout_problems(layout: Layout, robot_radius: float = ROBOT_RADIUS) -> list[str]:
     """Why a layout is not drivable: every aisle centreline and cross aisle must be free."""
     problems = []
     for (x, y, hx, hy, _) in layout.clutter:

@@ -501,6 +501,8 @@ def cmd_run(args) -> None:
                            "plots and run summary")
     reset_options = _env_kwargs(args.reset_option, "--reset-option") or None
     _check_run_outputs(args)
+    if not args.preference:
+        _check_replaceable_preference(out_dir / f"preference{suffix}.json")
     if args.video:
         env_kwargs.update(render_mode="rgb_array", render_size=(240, 320))
     if args.max_steps:
@@ -682,6 +684,22 @@ def _check_run_outputs(args) -> None:
             atomic.check_writable_file(args.summary)
         except ValueError as error:
             raise CommandError(f"--summary: {error}") from error
+
+
+def _check_replaceable_preference(path: pathlib.Path) -> None:
+    """``--from-expert`` replaces only a preference it wrote (those record the checkpoint's
+    sha256): not the one an experiment kept with its model, nor one written by hand."""
+    if not path.exists():
+        return
+    try:
+        own = "model_sha256" in json.loads(path.read_text())
+    except (OSError, ValueError, TypeError):
+        own = False
+    if not own:
+        raise CommandError(
+            f"{path} holds a preference testbed run did not build (an experiment's kept "
+            f"preference, or one written by hand), which --from-expert would replace; act with "
+            f"it: --preference {path}, or build a new one elsewhere: --out DIR")
 
 
 def _sha256(path: pathlib.Path) -> str:

@@ -93,7 +93,7 @@ class MujocoEnv(gym.Env):
         self._observation_renderer: CameraRenderer | None = None
         self._video_renderer: CameraRenderer | None = None
         self._depth_renderer: CameraRenderer | None = None
-        self._reset_failed = False
+        self._ready = False  # no episode until a reset() has finished
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt)}
         self.observation_space = (self._pixel_space() if obs_mode == PIXELS
                                   else self._task_observation_space(obs_mode))
@@ -135,11 +135,11 @@ class MujocoEnv(gym.Env):
         options = dict(options or {})
         self.check_reset_options(options)
         super().reset(seed=seed)
-        self._reset_failed = True  # until the task's reset has finished
+        self._ready = False  # until the task's reset has finished
         self.physics.reset()
         self._task_reset(options)
         self.physics.forward()
-        self._reset_failed = False
+        self._ready = True
         return self._observation(), self._task_info()
 
     def check_reset_options(self, options: dict[str, Any]) -> None:
@@ -153,9 +153,9 @@ class MujocoEnv(gym.Env):
         self._task_check_options(options)
 
     def step(self, action):
-        if self._reset_failed:
-            raise RuntimeError("the last reset() failed, so the episode is half-built; call "
-                               "reset() again before step()")
+        if not self._ready:
+            raise RuntimeError("no episode to step: call reset() before step() (the first "
+                               "time, and again after a reset() that failed)")
         self._check_action(action)
         self._task_apply_action(action)
         self.physics.step(self.frame_skip)

@@ -338,11 +338,17 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
                  "position"]) == 2
     assert "--reset-option expects key=value" in capsys.readouterr().err
     for option, message in (("positon=0.3", "unknown reset option(s) 'positon'"),
-                            ("position=9", "position must be a number in [-1.2, 0.45]")):
+                            ("position=9", "position must be a number in [-1.2, 0.45)")):
         assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--reset-option",
                      option, "--summary", str(tmp_path / "refused.json")]) == 2
         assert message in capsys.readouterr().err
     assert not (tmp_path / "refused.json").exists()
+    kept = json.loads(preference)  # as an experiment keeps one beside its model: no sha256
+    del kept["model_sha256"]
+    (run / "preference.json").write_text(json.dumps(kept))
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1"]) == 2
+    assert "testbed run did not build" in capsys.readouterr().err
+    assert json.loads((run / "preference.json").read_text()) == kept
 
 
 def _debug_run(tmp_path, mode: str, episodes: int, steps: int):

@@ -16,6 +16,7 @@ import torch
 
 from testbed import atomic  # stdlib only, as testbed.faults in the trainer
 from training.data import action_vectors
+from training.devices import forked_rng
 from training.model import Gaussian, StateSpaceModel
 from training.planner import (
     Plan,
@@ -45,13 +46,15 @@ def policies_for(action_space: gym.Space) -> tuple[torch.Tensor, list]:
 @torch.no_grad()
 def posterior_states(model: StateSpaceModel, observations: np.ndarray,
                      actions: np.ndarray) -> torch.Tensor:
-    """Posterior means along one episode: ``observations`` (T+1, ...), ``actions`` (T, ...)."""
+    """Posterior means along one episode: ``observations`` (T+1, ...), ``actions`` (T, ...);
+    on the CPU, wherever the model is."""
     previous = np.zeros((len(observations), model.action_size), np.float32)
     if len(actions):
         previous[1:] = action_vectors(np.asarray(actions), model.action_space)
-    rollout = model.observe(torch.as_tensor(np.asarray(observations))[None],
-                            torch.as_tensor(previous)[None])
-    return torch.stack([p.mean[0] for p in rollout["posteriors"]])
+    device = model_device(model)
+    rollout = model.observe(torch.as_tensor(np.asarray(observations))[None].to(device),
+                            torch.as_tensor(previous)[None].to(device))
+    return torch.stack([p.mean[0] for p in rollout["posteriors"]]).cpu()
 
 
 def preference_from_demonstration(model, observations, actions, kind: str = "end",
@@ -104,17 +107,18 @@ def smoothed_initial_states(model, candidates: torch.Tensor, episodes,
         raise ValueError(f"candidates must be (C, state_size), got {tuple(candidates.shape)}")
     if steps < 0:
         raise ValueError(f"steps must be >= 0, got {steps}")
-    chosen = []
+    device, chosen = model_device(model), []
     for observations, actions in episodes:
+        observations, actions = observations.to(device), actions.to(device)
         horizon = min(steps, len(actions), len(observations) - 1)
-        states = candidates
+        states = candidates.to(device)
         score = model.likelihood(states).log_prob(
             observations[0].expand(len(states), *observations.shape[1:]))
         for t in range(horizon):
             states = model.transition(states, actions[t].expand(len(states), -1)).mean
             score = score + model.likelihood(states).log_prob(
                 observations[t + 1].expand(len(states), *observations.shape[1:]))
-        chosen.append(candidates[int(torch.argmax(score))])
+        chosen.append(candidates[int(torch.argmax(score))])  # where the caller's were
     return torch.stack(chosen)
 
 
@@ -133,7 +137,7 @@ def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 
                          "step of every episode, which is for vector observations; this model "
                          "reads pixels")
     episodes, pool = [], []
-    with torch.random.fork_rng(devices=[]):
+    with forked_rng(model_device(model)):
         torch.manual_seed(seed)
         for episode in minari.MinariDataset(str(directory)).iterate_episodes():
             observations = model.prepare_observations(torch.as_tensor(episode.observations))

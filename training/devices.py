@@ -52,3 +52,13 @@ def describe_device(device) -> dict:
     if device.type != "cuda":
         return {"type": device.type}
     return {"type": "cuda", "name": torch.cuda.get_device_name(device)}
+
+
+def forked_rng(device):
+    """``torch.random.fork_rng`` over the CPU's generator and, for a GPU, that device's:
+    draws seeded inside (``torch.manual_seed`` reseeds the GPUs too) leave the caller's
+    streams as they were."""
+    import torch
+
+    device = torch.device(device)
+    return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])

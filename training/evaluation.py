@@ -21,6 +21,8 @@ import numpy as np
 import torch
 
 from training.data import action_vectors
+from training.devices import forked_rng
+from training.planner import model_device
 from training.trainer import load_model
 
 HORIZONS = (1, 10, 30)
@@ -96,14 +98,17 @@ def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons
     horizons = tuple(sorted(set(horizons)))
     if not horizons or horizons[0] < 1:
         raise ValueError(f"open-loop horizons must be integers >= 1, got {list(horizons)}")
+    if not 0 < held_out < 1:
+        raise ValueError(f"held_out is the fraction of episodes kept from the probes' fit, in "
+                         f"(0, 1); got {held_out!r}")
 
     dataset = minari.MinariDataset(data_dir)
     model = load_model(run_dir, dataset.observation_space, dataset.action_space)
     total = dataset.total_episodes if max_episodes is None else min(max_episodes,
                                                                     dataset.total_episodes)
-    split = max(1, int(round(total * (1 - held_out))))
-    if split >= total:
+    if total < 2:
         raise ValueError(f"need at least 2 episodes to hold some out, the dataset has {total}")
+    split = min(total - 1, max(1, int(round(total * (1 - held_out)))))  # both parts non-empty
     features = {"train": [], "test": []}
     truths = {"train": [], "test": []}
     reconstruction, open_loop = [], {h: [] for h in horizons}
@@ -156,15 +161,16 @@ def imagined_episode(model, observations, actions, samples: int | None = None,
     mean of ``samples`` rollouts; 100 for vectors, 10 for images) against the recorded ones,
     over the episode and at its last step. Draws from ``seed``; the global RNG is kept."""
     samples = samples or (10 if model.is_image else 100)
-    observations = torch.as_tensor(np.asarray(observations))
-    actions = torch.as_tensor(action_vectors(np.asarray(actions), model.action_space))
+    device = model_device(model)
+    observations = torch.as_tensor(np.asarray(observations)).to(device)
+    actions = torch.as_tensor(action_vectors(np.asarray(actions), model.action_space)).to(device)
     if len(observations) != len(actions) + 1 or len(actions) < 1:
         raise ValueError(f"an episode has one observation more than actions, and at least one "
                          f"action; got {len(observations)} and {len(actions)}")
-    with torch.random.fork_rng(devices=[]):
+    with forked_rng(device):
         torch.manual_seed(seed)
         first = model.observe(observations[None, :1].expand(samples, 1, *observations.shape[1:]),
-                              torch.zeros(samples, 1, model.action_size))
+                              torch.zeros(samples, 1, model.action_size, device=device))
         imagined = model.imagine(first["states"][:, -1], actions[None].expand(samples, -1, -1))
     truth = model.prepare_observations(observations[1:])
     errors = torch.stack([((model.decode(imagined["states"][:, t]).mean.mean(0) - truth[t]) ** 2)

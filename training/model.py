@@ -77,10 +77,12 @@ class Gaussian:
     std: torch.Tensor
 
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
-        """One reparameterised draw, from ``generator`` if given (else torch's global one)."""
+        """One reparameterised draw, from ``generator`` if given (else torch's global one); a
+        CPU generator draws for a GPU distribution too."""
+        device = self.std.device if generator is None else generator.device
         noise = torch.randn(self.std.shape, generator=generator, dtype=self.std.dtype,
-                            device=self.std.device)
-        return self.mean + self.std * noise
+                            device=device)
+        return self.mean + self.std * noise.to(self.std.device)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         """Summed over all but the batch dimension."""

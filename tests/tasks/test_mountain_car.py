@@ -233,6 +233,7 @@ def test_any_continuous_action_is_either_applied_or_rejected_before_stepping(val
 @pytest.mark.parametrize(("options", "message"), [
     ({"position": float("nan")}, "position must be a number in"),  # crashed the process
     ({"position": 2.0}, "position must be a number in"),  # beyond the end of the hill
+    ({"position": 0.45}, "position must be a number in \\[-1.2, 0.45\\)"),  # at the flag
     ({"velocity": 20}, "velocity must be a number in"),
     ({"velocity": "fast"}, "velocity must be a number in"),
     ({"positon": 0.3}, "unknown reset option.*'positon'.*accepts position, velocity"),
@@ -248,6 +249,16 @@ def test_bad_reset_options_are_refused_before_the_episode_changes(options, messa
     env.step(1)  # the episode goes on
     again, _ = env.reset(seed=0, options={"position": np.float32(-0.5), "velocity": 0})
     np.testing.assert_array_equal(again, first)
+
+
+def test_a_start_at_the_flag_and_a_step_before_any_reset_are_refused():
+    from tasks.mountain_car import MountainCarEnv
+
+    with pytest.raises(ValueError, match="must end short of the flag"):
+        MountainCarEnv("state", initial_position_range=(0.45, 0.45))
+    env = MountainCarEnv("state")  # unwrapped: no OrderEnforcing
+    with pytest.raises(RuntimeError, match="call reset\\(\\) before step\\(\\)"):
+        env.step(1)
 
 
 def test_config_from_a_dict_as_env_kwarg_gives_it():

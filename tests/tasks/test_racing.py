@@ -202,7 +202,14 @@ def test_bad_settings_are_refused():
     small = RacingEnv("state", track={"tile_length": 0.2})  # more tiles than fit
     with pytest.raises(ValueError, match="the generated track has"):
         small.reset(seed=0)
-    with pytest.raises(RuntimeError, match="last reset\\(\\) failed"):
+    with pytest.raises(RuntimeError, match="call reset\\(\\) before step\\(\\)"):
         small.step(np.array([0.0, 0.5, 0.0], np.float32))  # a half-built episode
+    for settings, message in (({"track": {"tile_length": 0.0}}, "tile_length must be a finite"),
+                              ({"track": {"checkpoints": 2}}, "checkpoints must be an integer"),
+                              ({"track": {"radius": 80.0}}, "does not fit the 45.0 m playfield"),
+                              ({"car": {"max_steer": 0.9}}, "the steering joints' range"),
+                              ({"car": {"max_tiles": 0}}, "max_tiles must be an integer >= 8")):
+        with pytest.raises(ValueError, match=message):  # at construction, not at reset
+            RacingEnv("state", **settings)
     with pytest.raises(ValueError, match="unknown obs_mode"):
         RacingEnv("lidar")

@@ -154,8 +154,10 @@ def test_discrete_mode_and_bad_settings():
     assert env.action_space.contains(env.expert_action())
     with pytest.raises(ValueError, match="reward must be one of"):
         WarehouseEnv("state", reward="money")
+    continuous = WarehouseEnv("state")
+    continuous.reset(seed=0)
     with pytest.raises(ValueError, match="is outside Box"):
-        WarehouseEnv("state").step(np.array([0.1, MAX_ANGULAR * 2], np.float32))
+        continuous.step(np.array([0.1, MAX_ANGULAR * 2], np.float32))
 
 
 def test_views_are_distinct_enough_to_tell_where_the_robot_is():
@@ -207,6 +209,7 @@ def test_layout_ranges_beyond_the_scene_are_refused_and_an_asked_for_aisle_is_dr
         LayoutRanges(clutter=(3, 2))
     for bad, reason in (({"aisles": 3}, "aisles must be a \\(low, high\\) pair"),
                         ({"aisle_width": 2.0}, "aisle_width must be a \\(low, high\\) pair"),
+                        ({"aisle_width": (0.5, 0.6)}, "1.12 <= low <= high"),
                         ({"aisles": [3, 4, 5]}, "aisles must be a \\(low, high\\) pair"),
                         ({"modules": [4.5, 5]}, "modules must be whole numbers"),
                         ({"aisle": [3, 4]}, "LayoutRanges has no aisle; its fields are aisles")):

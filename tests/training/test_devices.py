@@ -109,3 +109,26 @@ def test_a_pixel_agent_plans_on_the_gpu_and_its_run_is_recorded(tmp_path):
     env.close()
     assert agent.belief.device.type == "cuda"
     assert (tmp_path / "run.rrd").stat().st_size > 0
+
+
+@needs_cuda
+def test_the_preference_helpers_and_the_reference_planner_take_a_model_on_the_gpu():
+    from training.agent import posterior_states, smoothed_initial_states
+    from training.evaluation import imagined_episode
+    from training.planner import loop_root_G
+
+    rng = np.random.default_rng(0)
+    observations = rng.uniform(-1, 0.5, (12, 1)).astype(np.float32)
+    actions = rng.integers(2, size=11)
+    model = _car_model()
+    on_gpu = copy.deepcopy(model).cuda()
+    states = posterior_states(on_gpu, observations, actions)
+    assert states.device.type == "cpu" and states.shape == (12, 4)  # the noise is the GPU's
+    episode = (torch.as_tensor(observations), torch.nn.functional.one_hot(
+        torch.as_tensor(actions), 2).float())
+    assert smoothed_initial_states(on_gpu, states, [episode], 5).device.type == "cpu"
+    assert imagined_episode(on_gpu, observations, actions, samples=4)["steps"] == 11
+    planner = Planner(on_gpu, discrete_policies(2), Gaussian(torch.zeros(4), torch.ones(4)),
+                      PlannerConfig(horizon=2, depth=1, samples=8, rho=0.5),
+                      generator=torch.Generator().manual_seed(0))
+    assert loop_root_G(planner, torch.zeros(8, 4)).shape == (2,)

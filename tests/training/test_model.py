@@ -463,3 +463,7 @@ def test_evaluating_a_model_is_seeded_and_keeps_the_callers_random_state(vector_
     assert torch.equal(torch.get_rng_state(), before)
     torch.rand(7)  # whatever the caller drew does not change the result
     assert evaluate(tmp_path / "run", vector_dataset, horizons=(1, 3)) == first
+    two = evaluate(tmp_path / "run", vector_dataset, horizons=(1,), max_episodes=2)
+    assert two["episodes"] == {"probe_fit": 1, "held_out": 1}  # round(2 * 0.8) would hold none
+    with pytest.raises(ValueError, match="in \\(0, 1\\); got 0"):
+        evaluate(tmp_path / "run", vector_dataset, held_out=0)
