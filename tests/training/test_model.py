@@ -146,16 +146,24 @@ def test_resume_refuses_changed_training_settings_and_keeps_the_run(vector_datas
                  resume=True)["step"] == 20
 
 
-def test_a_run_saved_before_a_model_field_existed_resumes(vector_dataset, tmp_path):
+def _run_saved_without(dataset, tmp_path, config: str, field: str):
+    """A 10-step debug run whose checkpoint's ``config`` lacks ``field``, as one saved before
+    the field existed: (run, model config, train config)."""
     model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
     train_config.steps = 10
     run = tmp_path / "run"
-    train(vector_dataset, run, model_config, train_config, cache_root=tmp_path)
+    train(dataset, run, model_config, train_config, cache_root=tmp_path)
     payload = torch.load(run / "checkpoint.pt", weights_only=True)
-    older = json.loads(payload["model_config"])
-    del older["decoder_base_channels"]  # a field added on 2026-12-20
-    payload["model_config"] = json.dumps(older, sort_keys=True)
+    older = json.loads(payload[config])
+    del older[field]
+    payload[config] = json.dumps(older, sort_keys=True)
     torch.save(payload, run / "checkpoint.pt")
+    return run, model_config, train_config
+
+
+def test_a_run_saved_before_a_model_field_existed_resumes(vector_dataset, tmp_path):
+    run, model_config, train_config = _run_saved_without(  # a field added on 2026-12-20
+        vector_dataset, tmp_path, "model_config", "decoder_base_channels")
     train_config.steps = 20
     assert train(vector_dataset, run, model_config, train_config, cache_root=tmp_path,
                  resume=True)["step"] == 20
@@ -166,15 +174,8 @@ def test_a_run_saved_before_a_model_field_existed_resumes(vector_dataset, tmp_pa
 
 def test_a_training_setting_added_since_a_run_was_saved_is_held_to_its_default(
         vector_dataset, tmp_path):
-    model_config, train_config = preset("debug", gym.spaces.Box(-1, 1, (1,)))
-    train_config.steps = 10
-    run = tmp_path / "run"
-    train(vector_dataset, run, model_config, train_config, cache_root=tmp_path)
-    payload = torch.load(run / "checkpoint.pt", weights_only=True)
-    older = json.loads(payload["train_config"])
-    del older["clip_grad_norm"]  # as a run saved before the field existed
-    payload["train_config"] = json.dumps(older, sort_keys=True)
-    torch.save(payload, run / "checkpoint.pt")
+    run, model_config, train_config = _run_saved_without(
+        vector_dataset, tmp_path, "train_config", "clip_grad_norm")
     with pytest.raises(CheckpointError, match="clip_grad_norm was 0.0, now 1.0"):
         train(vector_dataset, run, model_config,
               dataclasses.replace(train_config, steps=20, clip_grad_norm=1.0),
