@@ -2,9 +2,9 @@
 
 Minari reads whole episodes, so the first use decodes the dataset once, episode by
 episode, into memory-mapped arrays in a cache folder keyed by the dataset's metadata and
-its data files (size and modification time); after that a 15-step sample reads 15 frames. The action before the
-first observation of an episode is a zero vector, as in the paper (figure 3).
-Discrete actions become one-hot vectors.
+its data files (size and modification time); after that a 15-step sample reads 15 frames.
+The action before the first observation of an episode is a zero vector, as in the paper
+(figure 3). Discrete actions become one-hot vectors.
 
 Optionally, an episode that terminated (reached its goal, not its time limit) continues
 for ``absorbing`` more steps in which its last observation repeats under random actions:
