@@ -192,9 +192,7 @@ def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
 
 def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_is_copied(
         tmp_path):
-    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations
-
-    from testbed.experiment import model_fingerprint
+    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations, model_fingerprint
     from training.trainer import FORMAT_VERSION
 
     protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
@@ -460,7 +458,8 @@ def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
     for args in (command, [*command, "--report"]):
         assert main(args) == 2
         err = capsys.readouterr().err
-        assert "active-inference-plus: planner.samples: 99 -> 8, training.model.hidden_size: 7" in err
+        assert ("active-inference-plus: planner.samples: 99 -> 8, "
+                "training.model.hidden_size: 7") in err
         assert "dqn-state: learning_rate: 0.01 -> 0.001" in err
         assert "active-inference:" not in err and "delete those agents' cells" in err
     assert (out / "experiment.json").read_text() == before
@@ -1093,7 +1092,6 @@ def test_an_episode_succeeds_by_its_info_else_by_terminating():
 def test_a_cell_interrupted_while_stored_leaves_the_stored_one_as_it_was(tmp_path, monkeypatch,
                                                                          failing_write):
     import base64
-
     import io
 
     from testbed import atomic
