@@ -9,6 +9,7 @@ steps=${2:-1350}
 if [ -e "$out" ]; then echo "$out exists: name a new folder" >&2; exit 2; fi
 out=$(realpath -m "$out")
 cd "$(dirname "$0")/.."
+[ -x .venv/bin/testbed ] || bash scripts/setup.sh
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 .venv/bin/testbed generate testbed/WarehouseDiscrete-v0 --episodes 20 --policy expert \
   --noise 0.2 --seed 0 --obs-mode pixels --out "$out/data"
