@@ -112,12 +112,15 @@ class Plan:
     children, ``observation_means`` (branches, K, *obs) for pictures and
     ``observation_variance`` (branches, K), the spread of the predicted observations that the
     ambiguity is the entropy of, averaged over observation dimensions, and ``entropy``
-    (branches, K), that entropy before the 1/rho.
+    (branches, K), that entropy before the 1/rho. ``rho`` and ``gamma`` are the weights the
+    levels were combined with.
     """
 
     G: torch.Tensor  # (P,) for the root policies
     action_index: int
     levels: list[dict]
+    rho: float
+    gamma: float
 
 
 def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
@@ -267,16 +270,9 @@ class Planner:
                     "actions": actions,
                 }
             )
-        # bottom-up: a branch's G adds its children's G weighted by softmax(-gamma G)
-        below = None
-        for level in reversed(levels):
-            total = level["local"].clone()
-            if below is not None:
-                children = below.reshape(-1, count)
-                weights = torch.softmax(-config.gamma * children, dim=1)
-                total = total + (weights * children).sum(1)
-            level["G"] = total
-            below = total
+        for level, G in zip(levels, _backed_up([level["local"] for level in levels], count,
+                                               config.gamma), strict=True):
+            level["G"] = G
         levels = [{key: value.cpu() for key, value in level.items()} for level in levels]
         root = levels[0]["G"]
         if config.selection == "argmin":
@@ -284,7 +280,7 @@ class Planner:
         else:
             probabilities = torch.softmax(-config.gamma * root, 0)
             choice = int(torch.multinomial(probabilities, 1, generator=self.generator))
-        return Plan(root, choice, levels)
+        return Plan(root, choice, levels, config.rho, config.gamma)
 
     def _ambiguity_in_chunks(self, steps: torch.Tensor, branches: int):
         """:meth:`_ambiguity` of (K * branches, N, S) states, a few steps per call for images so
@@ -316,6 +312,29 @@ class Planner:
             spread = _sample_statistics(observed, 1e-12)
         variance = (spread.std**2).flatten(1).mean(1)
         return _gaussian_entropy(spread.std), means.mean(1), variance
+
+
+def _backed_up(local_sums: list[torch.Tensor], count: int, gamma: float) -> list[torch.Tensor]:
+    """Every level's G from its branches' own K-step sums, bottom-up: a branch adds its
+    ``count`` children's G weighted by softmax(-gamma G)."""
+    totals, below = [], None
+    for local in reversed(local_sums):
+        total = local.clone()
+        if below is not None:
+            children = below.reshape(-1, count)
+            total = total + (torch.softmax(-gamma * children, dim=1) * children).sum(1)
+        totals.append(total)
+        below = total
+    return totals[::-1]
+
+
+def root_G_at(plan: Plan, rho: float) -> torch.Tensor:
+    """The root G that the same imagined tree gives at another rho (``math.inf``: the risk
+    alone). The levels keep the entropy before 1/rho, so re-weighing the trade-off needs no
+    new imagining, and at ``plan.rho`` this is ``plan.G``."""
+    local_sums = [(level["risk"] + (0.0 if math.isinf(rho) else level["entropy"] / rho)).sum(1)
+                  for level in plan.levels]
+    return _backed_up(local_sums, len(plan.G), plan.gamma)[0]
 
 
 @torch.no_grad()
@@ -398,4 +417,19 @@ def explain(plan: Plan, labels: list[str]) -> str:
         + ", ".join(f"{label}={float(g):.2f}" for label, g in zip(labels, plan.G, strict=True))
         + f"; chosen: {labels[plan.action_index]}"
     )
+    rows.append(rho_sweep(plan, labels))
     return "\n".join(rows)
+
+
+SWEEP_FACTORS = (0.01, 0.1, 1.0, 10.0, 100.0)
+
+
+def rho_sweep(plan: Plan, labels: list[str]) -> str:
+    """Which first action the lowest root G picks at rhos around the plan's, on these same
+    imagined trajectories: it shows whether the risk or the ambiguity decided."""
+    choices = []
+    for rho in [plan.rho * factor for factor in SWEEP_FACTORS] + [math.inf]:
+        label = labels[int(torch.argmin(root_G_at(plan, rho)))]
+        name = "risk alone" if math.isinf(rho) else f"rho={rho:g}"
+        choices.append(f"{name}: {label}" + (" (this plan's)" if rho == plan.rho else ""))
+    return "lowest root G on these trajectories at " + ", ".join(choices)

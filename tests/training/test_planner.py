@@ -14,6 +14,8 @@ from training.planner import (
     discrete_policies,
     explain,
     loop_root_G,
+    rho_sweep,
+    root_G_at,
 )
 
 
@@ -339,3 +341,39 @@ def test_a_seeded_planner_imagines_the_same_whatever_else_draws_from_torch(fused
                                                           torch.ones(model.state_dim)),
                     config, generator=torch.Generator().manual_seed(8)).plan(belief).G
     assert not torch.equal(first, other)  # the noise is drawn, not absent
+
+
+class NoisyUphill(LinearGaussian):
+    """Going up nears the preferred state 2 but is seen through noise that grows as e^s, so
+    the risk prefers up and, with enough weight on it, the ambiguity prefers down."""
+
+    def likelihood(self, state):
+        return Gaussian(state, 0.2 * torch.exp(state))
+
+
+def _uphill_plan(rho: float, depth: int = 2):
+    config = PlannerConfig(horizon=4, depth=depth, samples=2_000, rho=rho)
+    return Planner(NoisyUphill(), discrete_policies(2), PREFERENCE, config,
+                   generator=torch.Generator().manual_seed(3)).plan(torch.zeros(2_000, 1))
+
+
+def test_root_G_at_another_rho_is_what_planning_at_that_rho_gives():
+    plan = _uphill_plan(0.5)
+    assert torch.equal(root_G_at(plan, 0.5), plan.G)
+    for rho in (0.05, 5.0):  # the same seed imagines the same trajectories at any rho
+        assert torch.allclose(root_G_at(plan, rho), _uphill_plan(rho).G, rtol=1e-5)
+    risk_alone = root_G_at(plan, math.inf)
+    assert torch.allclose(risk_alone, root_G_at(plan, 1e12), rtol=1e-5)
+    assert not torch.allclose(risk_alone, plan.G)
+
+
+def test_the_rho_sweep_shows_where_the_ambiguity_takes_over_the_choice():
+    plan = _uphill_plan(0.5, depth=1)
+    line = rho_sweep(plan, ["up", "down"])
+    choices = dict(part.split(": ") for part in line.split(" at ", 1)[1].split(", "))
+    # over 4 steps the ambiguity of up exceeds that of down by about 10 nats before 1/rho,
+    # its risk is lower by about 40 (closed form), so down wins for rho below about 0.25
+    assert choices["rho=0.005"] == choices["rho=0.05"] == "down"
+    assert choices["rho=0.5"] == "up (this plan's)"
+    assert choices["rho=5"] == choices["rho=50"] == choices["risk alone"] == "up"
+    assert line in explain(plan, ["up", "down"]).splitlines()
