@@ -233,3 +233,22 @@ def test_a_geom_whose_material_is_transparent_is_not_logged_and_a_recoloured_one
     model.mat_rgba[model.geom_matid[1]] = [0, 0, 1, 1]  # the crate's material turns blue
     _log_geometry(stream, model, signatures)
     assert "scene/geoms/crate" in logged
+
+
+@pytest.mark.parametrize("depth", [1, 6])
+def test_decision_bars_stay_readable_for_a_deep_tree(tmp_path, depth):
+    import imageio.v3 as iio
+    import torch
+
+    from training.planner import Plan
+    from viz.plots import policy_bars
+
+    generator = torch.Generator().manual_seed(0)
+    levels = [{key: torch.rand(2 ** (level + 1), 3, generator=generator)
+               for key in ("risk", "ambiguity", "G")} for level in range(depth)]
+    plan = Plan(torch.zeros(2), 0, levels, rho=0.1, gamma=1.0)
+    height, width, _ = iio.imread(policy_bars(plan, ["left", "right"], tmp_path / "bars.png")).shape
+    if depth == 1:  # two policies side by side, as figures 6 and 7
+        assert width > height
+    else:  # 64 policies a row each, not a strip thousands of pixels wide
+        assert height > width and width < 1000 and height > 64 * 20

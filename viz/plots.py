@@ -50,21 +50,40 @@ def training_curves(metrics_path, out) -> pathlib.Path:
         plt.close(figure)
 
 
+ROWS_FROM = 13  # leaves from which the bars lie in rows: D=6 with two actions has 64
+
+
 def policy_bars(plan, labels: list[str], out, title: str = "") -> pathlib.Path:
-    """Risk, ambiguity and G of every leaf policy of one decision (figures 6 and 7)."""
+    """Risk, ambiguity and G of every leaf policy of one decision (figures 6 and 7): side by
+    side for a few policies, one row each for a deep tree, the lowest G in bold."""
     from training.planner import leaf_summaries
 
     names, risks, ambiguities = zip(*leaf_summaries(plan, labels), strict=True)
+    totals = np.add(risks, ambiguities)
+    rows = len(names) >= ROWS_FROM
     plt = _pyplot()
-    figure, axis = plt.subplots(figsize=(max(5, 0.7 * len(names) + 2), 3.5), dpi=110)
-    x = np.arange(len(names))
-    axis.bar(x - 0.27, risks, 0.27, label="risk (KL)")
-    axis.bar(x, ambiguities, 0.27, label="ambiguity / rho")
-    axis.bar(x + 0.27, np.add(risks, ambiguities), 0.27, label="G")
-    axis.set_xticks(x, names, rotation=45, ha="right")
-    axis.axhline(0, color="black", linewidth=0.5)
-    axis.set_title(title or "expected free energy per policy")
-    axis.legend()
+    size = (8, 0.24 * len(names) + 1.6) if rows else (max(5, 0.7 * len(names) + 2), 3.5)
+    figure, axis = plt.subplots(figsize=size, dpi=110)
+    position = np.arange(len(names))
+    draw = axis.barh if rows else axis.bar
+    for offset, values, label in ((-0.27, risks, "risk (KL)"),
+                                  (0.0, ambiguities, "ambiguity / rho"), (0.27, totals, "G")):
+        draw(position + offset, values, 0.27, label=label)
+    if rows:
+        axis.set_yticks(position, names)
+        axis.set_ylim(len(names) - 0.5, -0.5)  # the tree's order, read from the top
+        axis.axvline(0, color="black", linewidth=0.5)
+        ticks = axis.get_yticklabels()
+    else:
+        axis.set_xticks(position, names, rotation=45, ha="right")
+        axis.axhline(0, color="black", linewidth=0.5)
+        ticks = axis.get_xticklabels()
+    ticks[int(np.argmin(totals))].set_fontweight("bold")
+    axis.set_title(title or "expected free energy per policy", pad=22 if rows else None)
+    if rows:  # above the rows, where it hides no bar
+        axis.legend(loc="lower center", bbox_to_anchor=(0.5, 1.0), ncol=3, frameon=False)
+    else:
+        axis.legend()
     figure.tight_layout()
     try:
         return _save(figure, out)
