@@ -246,7 +246,8 @@ def test_run_acts_by_active_inference_and_explains_the_first_decision(tmp_path, 
     output = capsys.readouterr().out
     assert "root G:" in output and "left-right" in output and "success rate" in output
     assert "predicted-observation variance" in output
-    assert "rho=0.1: " in output and "(this plan's), rho=1: " in output and "risk alone: " in output
+    assert "rho=0.1: " in output and "(the given rho), rho=1: " in output
+    assert "risk alone: " in output
     summary = json.loads((run / "run-summary.json").read_text())
     assert summary["episodes"] == 1 and summary["results"][0]["steps"] > 0
     final = summary["results"][0]["final_info"]  # the last step's scalar ground truth

@@ -236,18 +236,29 @@ def test_a_geom_whose_material_is_transparent_is_not_logged_and_a_recoloured_one
 
 
 @pytest.mark.parametrize("depth", [1, 6])
-def test_decision_bars_stay_readable_for_a_deep_tree(tmp_path, depth):
+def test_decision_bars_stay_readable_for_a_deep_tree(tmp_path, monkeypatch, depth):
     import imageio.v3 as iio
     import torch
 
-    from training.planner import Plan
-    from viz.plots import policy_bars
+    import viz.plots
+    from training.planner import Plan, leaf_summaries
 
     generator = torch.Generator().manual_seed(0)
     levels = [{key: torch.rand(2 ** (level + 1), 3, generator=generator)
                for key in ("risk", "ambiguity", "G")} for level in range(depth)]
     plan = Plan(torch.zeros(2), 0, levels, rho=0.1, gamma=1.0)
-    height, width, _ = iio.imread(policy_bars(plan, ["left", "right"], tmp_path / "bars.png")).shape
+    bold, save = [], viz.plots._save
+
+    def save_noting_bold_names(figure, path):
+        ticks = [*figure.axes[0].get_xticklabels(), *figure.axes[0].get_yticklabels()]
+        bold.extend(tick.get_text() for tick in ticks if tick.get_fontweight() == "bold")
+        return save(figure, path)
+
+    monkeypatch.setattr(viz.plots, "_save", save_noting_bold_names)
+    out = viz.plots.policy_bars(plan, ["left", "right"], tmp_path / "bars.png")
+    leaves = leaf_summaries(plan, ["left", "right"])
+    assert bold == [min(leaves, key=lambda leaf: leaf[1] + leaf[2])[0]]
+    height, width, _ = iio.imread(out).shape
     if depth == 1:  # two policies side by side, as figures 6 and 7
         assert width > height
     else:  # 64 policies a row each, not a strip thousands of pixels wide

@@ -331,7 +331,8 @@ def _backed_up(local_sums: list[torch.Tensor], count: int, gamma: float) -> list
 def root_G_at(plan: Plan, rho: float) -> torch.Tensor:
     """The root G that the same imagined tree gives at another rho (``math.inf``: the risk
     alone). The levels keep the entropy before 1/rho, so re-weighing the trade-off needs no
-    new imagining, and at ``plan.rho`` this is ``plan.G``."""
+    new imagining; at ``plan.rho`` this is ``plan.G`` (to rounding, for a tree imagined on a
+    GPU)."""
     local_sums = [(level["risk"] + (0.0 if math.isinf(rho) else level["entropy"] / rho)).sum(1)
                   for level in plan.levels]
     return _backed_up(local_sums, len(plan.G), plan.gamma)[0]
@@ -429,7 +430,8 @@ def rho_sweep(plan: Plan, labels: list[str]) -> str:
     imagined trajectories: it shows whether the risk or the ambiguity decided."""
     choices = []
     for rho in [plan.rho * factor for factor in SWEEP_FACTORS] + [math.inf]:
-        label = labels[int(torch.argmin(root_G_at(plan, rho)))]
+        given = rho == plan.rho
+        label = labels[int(torch.argmin(plan.G if given else root_G_at(plan, rho)))]
         name = "risk alone" if math.isinf(rho) else f"rho={rho:g}"
-        choices.append(f"{name}: {label}" + (" (this plan's)" if rho == plan.rho else ""))
+        choices.append(f"{name}: {label}" + (" (the given rho)" if given else ""))
     return "lowest root G on these trajectories at " + ", ".join(choices)

@@ -371,9 +371,9 @@ def test_the_rho_sweep_shows_where_the_ambiguity_takes_over_the_choice():
     plan = _uphill_plan(0.5, depth=1)
     line = rho_sweep(plan, ["up", "down"])
     choices = dict(part.split(": ") for part in line.split(" at ", 1)[1].split(", "))
-    # over 4 steps the ambiguity of up exceeds that of down by about 10 nats before 1/rho,
-    # its risk is lower by about 40 (closed form), so down wins for rho below about 0.25
+    # over 4 steps the ambiguity of up exceeds that of down by about 11 nats before 1/rho,
+    # its risk is lower by 40 (closed form), so down wins for rho below about 0.28
     assert choices["rho=0.005"] == choices["rho=0.05"] == "down"
-    assert choices["rho=0.5"] == "up (this plan's)"
+    assert choices["rho=0.5"] == "up (the given rho)"
     assert choices["rho=5"] == choices["rho=50"] == choices["risk alone"] == "up"
     assert line in explain(plan, ["up", "down"]).splitlines()
