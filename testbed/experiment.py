@@ -59,6 +59,9 @@ class ActiveInferenceArm:
     #: horizons to choose K among, per model, on ``selection_episodes`` starts apart from the
     #: evaluation's (most successes, then fewest steps, then the shorter); empty: the planner's
     horizons: tuple[int, ...] = ()
+    #: ambiguity weights to choose rho among, with each of those horizons, the same way (a
+    #: tie goes to the rho listed first); empty: the planner's
+    rhos: tuple[float, ...] = ()
     selection_episodes: int = 8
 
 
@@ -88,8 +91,10 @@ PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon":
 #: the mountain car's active-inference arms: the paper's; the absorbing goal, observation
 #: overshooting and a whitened risk on a finer tree, which leave the valley from rest; the
 #: same models planning 120 steps ahead instead of 90, which rescued three failing seeds of six
-#: on four starts (results/protocol-1.md, "Why seeds fail"); and the same models choosing
-#: between the two horizons on their own starts, apart from the evaluation's
+#: on four starts (results/protocol-1.md, "Why seeds fail"); the same models choosing
+#: between the two horizons on their own starts, apart from the evaluation's; and choosing
+#: the ambiguity's weight as well, the paper's rho or 1 (no one rho suits every model:
+#: README, "What the grid shows", 10,000 episodes)
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
     "active-inference-plus": PLUS_ARM,
@@ -97,6 +102,8 @@ MOUNTAIN_CAR_ARMS = {
         PLUS_ARM, planner={**PLUS_ARM.planner, "horizon": 20}, model_of="active-inference-plus"),
     "active-inference-plus-select": dataclasses.replace(
         PLUS_ARM, horizons=(15, 20), model_of="active-inference-plus"),
+    "active-inference-plus-select-rho": dataclasses.replace(
+        PLUS_ARM, horizons=(15, 20), rhos=(0.1, 1.0), model_of="active-inference-plus"),
 }
 MOUNTAIN_CAR_SMOKE_ARMS = {
     name: dataclasses.replace(arm, train_preset="debug", train_steps=None,
@@ -355,27 +362,28 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     else:
         preference, metric = _build_preference(cell, arm, model, observations, actions,
                                                work / "data", folder / PREFERENCE)
-    def planning_with(horizon: int):  # a fresh agent: its draws do not depend on what ran before
+    # a fresh agent each time: its draws do not depend on what ran before
+    def planning_with(horizon: int, rho: float):
         return agents.ActiveInferenceAgent(
             model, preference, env.action_space,
-            PlannerConfig(**{**arm.planner, "horizon": horizon}), seed=cell.seed, metric=metric,
-            device=device)
+            PlannerConfig(**{**arm.planner, "horizon": horizon, "rho": rho}), seed=cell.seed,
+            metric=metric, device=device)
 
-    selection = _choose_horizon(env, planning_with, arm, say) if arm.horizons else None
-    horizon = selection["horizon"] if selection else arm.planner["horizon"]
-    agent = planning_with(horizon)
+    selection = _choose_tree(env, planning_with, arm, say) if arm.horizons or arm.rhos else None
+    horizon, rho = chosen_tree(selection, arm.planner)
+    agent = planning_with(horizon, rho)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    known = (reused or {}).get("evaluations", {}).get(str(horizon))
+    known = (reused or {}).get("evaluations", {}).get(tree_key(horizon, rho))
     if known and known.get("device", "cpu") != torch.device(device).type:
         known = None  # it acted on another device type, so possibly otherwise
     if known:
-        say(f"K={horizon}: {known['cell']} evaluated this model so (same preference, starts "
-            "and agent seed), so its scores are this cell's")
+        say(f"{tree_key(horizon, rho)}: {known['cell']} evaluated this model so (same "
+            "preference, starts and agent seed), so its scores are this cell's")
         scores = {**{key: known[key] for key in EVALUATION_SCORES},
                   "evaluation_from": {key: known[key] for key in ("cell", "commit")}}
     else:
         say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
-            f"D={arm.planner['depth']}, N={arm.planner['samples']})")
+            f"D={arm.planner['depth']}, N={arm.planner['samples']}, rho={rho:g})")
         scores = _evaluate(env, agent.act, protocol.evaluation_episodes, say=say,
                            reset=agent.reset)
     result = {**scores,
@@ -388,24 +396,50 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     return {**result, "model_files": _pack_model(folder)}
 
 
-def _choose_horizon(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> dict:
-    """Each of ``arm.horizons`` acting on ``arm.selection_episodes`` starts of their own
-    (seeds from SELECTION_SEED, apart from the evaluation's); the chosen horizon has the most
-    successes, then the fewest steps, then the shortest tree. Returns the scores and choice."""
-    say(f"choosing K among {', '.join(map(str, arm.horizons))} on "
-        f"{_episodes(arm.selection_episodes)} apart from the evaluation's")
+def tree_key(horizon: int, rho: float) -> str:
+    """How a planner the arms share but for K and rho is named, in logs and in the
+    evaluations a kept model has (:func:`_known_evaluations`)."""
+    return f"K={horizon} rho={rho:g}"
+
+
+def chosen_tree(selection: dict | None, planner: dict) -> tuple[int, float]:
+    """The K and rho a cell planned its evaluation with: those its selection (a stored
+    ``horizon_selection``) chose, the planner's where it chose none."""
+    selection = selection or {}
+    return (selection.get("horizon", planner["horizon"]), selection.get("rho", planner["rho"]))
+
+
+def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> dict:
+    """Each K of ``arm.horizons`` with each rho of ``arm.rhos`` (the planner's, where the arm
+    lists none) acting on ``arm.selection_episodes`` starts of their own (seeds from
+    SELECTION_SEED, apart from the evaluation's); the chosen tree has the most successes,
+    then the fewest steps, then the shorter horizon, then the rho listed first. Returns the
+    scores (by K alone for an arm that chooses only K, as such cells were first stored) and
+    the choice (with ``rho`` for an arm that chooses it)."""
+    horizons, rhos = arm.horizons or (arm.planner["horizon"],), arm.rhos or (arm.planner["rho"],)
+    trees = [(horizon, rho) for horizon in horizons for rho in rhos]
+
+    def named(tree):  # by K alone where the arm chooses only K
+        return tree_key(*tree) if arm.rhos else f"K={tree[0]}"
+
+    say(f"choosing K among {', '.join(map(str, horizons))}"
+        + (f" and rho among {', '.join(f'{rho:g}' for rho in rhos)}" if arm.rhos else "")
+        + f" on {_episodes(arm.selection_episodes)} apart from the evaluation's")
     scores = {}
-    for horizon in arm.horizons:
-        agent = planning_with(horizon)
-        scores[horizon] = _evaluate(env, agent.act, arm.selection_episodes,
-                                    base_seed=SELECTION_SEED, reset=agent.reset)
-    chosen = min(arm.horizons, key=lambda horizon: (-scores[horizon]["success_rate"],
-                                                    scores[horizon]["mean_steps"], horizon))
-    say("; ".join(f"K={horizon}: success {score['success_rate']:.2f} in "
-                  f"{score['mean_steps']:.0f} steps" for horizon, score in scores.items())
-        + f"; planning with K={chosen}")
-    return {"horizon": chosen, "episodes": arm.selection_episodes, "seed": SELECTION_SEED,
-            "scores": {str(horizon): score for horizon, score in scores.items()}}
+    for tree in trees:
+        agent = planning_with(*tree)
+        scores[tree] = _evaluate(env, agent.act, arm.selection_episodes,
+                                 base_seed=SELECTION_SEED, reset=agent.reset)
+    chosen = min(trees, key=lambda tree: (-scores[tree]["success_rate"],
+                                          scores[tree]["mean_steps"], tree[0],
+                                          rhos.index(tree[1])))
+    say("; ".join(f"{named(tree)}: success {score['success_rate']:.2f} in "
+                  f"{score['mean_steps']:.0f} steps" for tree, score in scores.items())
+        + f"; planning with {named(chosen)}")
+    return {"horizon": chosen[0], **({"rho": chosen[1]} if arm.rhos else {}),
+            "episodes": arm.selection_episodes, "seed": SELECTION_SEED,
+            "scores": {(tree_key(*tree) if arm.rhos else str(tree[0])): score
+                       for tree, score in scores.items()}}
 
 
 def _pack_model(folder: pathlib.Path) -> dict:
@@ -712,7 +746,8 @@ def _source_folder(out: pathlib.Path, cell: Cell, protocol: Protocol) -> pathlib
 
 def _trains_alike(arm: ActiveInferenceArm, other: ActiveInferenceArm) -> bool:
     """Whether two arms train the same model: all but how they plan is equal."""
-    planning = {"planner": {}, "model_of": None, "horizons": (), "selection_episodes": 0}
+    planning = {"planner": {}, "model_of": None, "horizons": (), "rhos": (),
+                "selection_episodes": 0}
     return dataclasses.replace(arm, **planning) == dataclasses.replace(other, **planning)
 
 
@@ -742,12 +777,12 @@ def model_fingerprint(folder: pathlib.Path) -> str:
 
 def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
                        folder: pathlib.Path) -> dict:
-    """Horizon (a string) -> the scores and name (``cell``) of a stored evaluation that
-    planned with the model in ``folder`` as ``cell``'s arm would at that horizon: the same
-    model and preference, tree but for K, starts and agent seed take the same actions, so
-    the cell need not act them again, on the same device type (``device``; another's rounding
-    can tip a close decision). Evaluations of protocol 1, or themselves copied, do not
-    count."""
+    """:func:`tree_key` of K and rho -> the scores and name (``cell``) of a stored evaluation
+    that planned with the model in ``folder`` as ``cell``'s arm would at that K and rho: the
+    same model and preference, tree but for K and rho, starts and agent seed take the same
+    actions, so the cell need not act them again, on the same device type (``device``;
+    another's rounding can tip a close decision). Evaluations of protocol 1, or themselves
+    copied, do not count."""
     arm = protocol.active_inference[cell.agent]
     model, fingerprint = str(folder.relative_to(out)), model_fingerprint(folder)
     known = {}
@@ -759,9 +794,10 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
                 or evaluated_before_resets(stored) or "evaluation_from" in stored
                 or not all(key in stored for key in EVALUATION_SCORES)):
             continue
-        horizon = stored.get("horizon_selection", {}).get("horizon", other.planner["horizon"])
-        if {**other.planner, "horizon": horizon} == {**arm.planner, "horizon": horizon}:
-            known.setdefault(str(horizon), {
+        horizon, rho = chosen_tree(stored.get("horizon_selection"), other.planner)
+        tree = {"horizon": horizon, "rho": rho}
+        if {**other.planner, **tree} == {**arm.planner, **tree}:
+            known.setdefault(tree_key(horizon, rho), {
                 "cell": _cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
                 "device": stored.get("device", {}).get("type", "cpu"),  # before: all on the CPU
                 **{key: stored[key] for key in EVALUATION_SCORES}})
@@ -769,14 +805,15 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,
-                   horizon: int | None = None, device: str = "cpu") -> str:
+                   horizon: int | None = None, device: str = "cpu",
+                   rho: float | None = None) -> str:
     """The ``testbed run`` line that acts with a cell's kept model as the cell's evaluation
-    did: its planner (with ``horizon``, the one the cell chose, if it chose), preference,
+    did: its planner (with ``horizon`` and ``rho``, those the cell chose, if it chose), preference,
     episode seeds, agent seed and device type (floating point differs between devices), so
     it takes the same actions (``actions_sha256``). What it writes goes to
     ``runs/replay/<cell>``, not beside the kept model."""
     planner = {**protocol.active_inference[cell.agent].planner,
-               **({"horizon": horizon} if horizon else {})}
+               **({"horizon": horizon} if horizon else {}), **({"rho": rho} if rho else {})}
     flags = {"K": "horizon", "D": "depth", "N": "samples", "rho": "rho"}
     tree = " ".join(f"--{flag} {planner[field]}" for flag, field in flags.items())
     limit = f" --max-steps {protocol.max_steps}" if protocol.max_steps else ""
@@ -796,7 +833,7 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
     cell = _cell_of(result)
     path = _cell_path(out, cell)
     kept = result.pop("model_files", None)
-    chosen = result.get("horizon_selection", {}).get("horizon")
+    selection = result.get("horizon_selection", {})
     folder = None
     if "model_from" in result:  # another cell's kept model, planning this cell's way
         folder = out / "models" / result["model_from"]
@@ -821,7 +858,8 @@ def store_cell(result: dict, out: pathlib.Path, protocol: Protocol | None = None
         if protocol is not None:
             # cells before the device was recorded all planned on the CPU
             device = result.get("device", {}).get("type", "cpu")
-            result["replay"] = replay_command(cell, protocol, folder, chosen, device)
+            result["replay"] = replay_command(cell, protocol, folder, selection.get("horizon"),
+                                              device, selection.get("rho"))
     atomic.write_text(path, json.dumps(result, indent=1))
     (out / "failures" / f"{path.stem}.txt").unlink(missing_ok=True)  # an earlier try's
     fault_point("experiment-cell")

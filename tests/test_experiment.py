@@ -43,7 +43,8 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     assert main(argv) == 0
     cells = sorted((out / "cells").glob("*.json"))
     agents = ("active-inference", "active-inference-plus", "active-inference-plus-long",
-              "active-inference-plus-select", "dqn-state", "dqn-stack4")
+              "active-inference-plus-select", "active-inference-plus-select-rho", "dqn-state",
+              "dqn-stack4")
     assert len(cells) == len(agents) * 2 * 2  # agents x budgets x seeds
     rows = list(csv.DictReader(open(out / "results.csv")))
     assert {(r["agent"], r["budget"]) for r in rows} == {(a, b) for a in agents for b in ("1", "2")}
@@ -81,7 +82,7 @@ def test_smoke_experiment_runs_every_cell_and_resumes_only_missing_ones(tmp_path
     capsys.readouterr()
     assert main([*argv[:-4], "--workers", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "1 cell to run, 23 already done" in printed
+    assert "1 cell to run, 27 already done" in printed
     cell = "active-inference-1ep-seed0: "  # each phase, timed and named by its cell
     phases = [line.split(cell, 1)[1] for line in printed.splitlines()
               if cell in line and not line.startswith("done")]
@@ -155,7 +156,7 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
                 "cell": f"{same}-1ep-seed1", "commit": fixed["provenance"]["commit"]}
             cell = Cell("mountain-car", "active-inference-plus-select", 1, 1)
             model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
-            known = model["evaluations"][str(selection["horizon"])]
+            known = model["evaluations"][f"K={selection['horizon']} rho=0.1"]
             assert known["cell"] == same + "-1ep-seed1"
             assert known["device"] == fixed["device"]["type"]
             # an evaluation on another device type is not taken (its rounding may differ)
@@ -165,6 +166,29 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             assert "evaluation_from" not in acted
             assert {k: acted[k] for k in compared} == {k: fixed[k] for k in compared}
             assert acted["model_sha256"] == fixed["model_sha256"]  # of the bytes it planned with
+
+    # choosing rho too: at the paper's rho its starts act as the select arm's did
+    assert main([*base, "--agents", "active-inference-plus-select-rho"]) == 0
+    assert len(trained) == 1
+    for seed in (0, 1):
+        name = f"1ep-seed{seed}.json"
+        chose = json.loads((out / "cells" / f"active-inference-plus-select-rho-{name}").read_text())
+        select = json.loads((out / "cells" / f"active-inference-plus-select-{name}").read_text())
+        selection = chose["horizon_selection"]
+        assert sorted(selection["scores"]) == ["K=3 rho=0.1", "K=3 rho=1", "K=4 rho=0.1",
+                                               "K=4 rho=1"]
+        for horizon in ("3", "4"):
+            assert selection["scores"][f"K={horizon} rho=0.1"] == \
+                select["horizon_selection"]["scores"][horizon]
+        order = [(3, 0.1), (3, 1.0), (4, 0.1), (4, 1.0)]
+        best = min(order, key=lambda tree: (-selection["scores"][f"K={tree[0]} rho={tree[1]:g}"][
+            "success_rate"], selection["scores"][f"K={tree[0]} rho={tree[1]:g}"]["mean_steps"],
+            order.index(tree)))
+        assert (selection["horizon"], selection["rho"]) == best
+        replay = shlex.split(chose["replay"])
+        assert (int(replay[replay.index("--K") + 1]), float(replay[replay.index("--rho") + 1])) \
+            == best
+        assert ("evaluation_from" in chose) == (best[1] == 0.1)  # a known tree is not acted again
 
 
 def test_a_kept_model_that_cannot_be_read_stops_the_run_before_any_cell(tmp_path, capsys):
@@ -240,23 +264,29 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
     store("active-inference-plus-long")
     store("active-inference-plus-select", horizon_selection={"horizon": 15})
     known = _known_evaluations(out, plus, protocol, folder)
+    store("active-inference-plus-select-rho", horizon_selection={"horizon": 20, "rho": 1.0})
+    known = _known_evaluations(out, plus, protocol, folder)
     assert {k: v["cell"] for k, v in known.items()} == {
-        "20": "active-inference-plus-long-100ep-seed3",
-        "15": "active-inference-plus-select-100ep-seed3"}
-    assert known["15"]["commit"] == "c0ffee" and known["15"]["actions_sha256"] == "ab"
+        "K=20 rho=0.1": "active-inference-plus-long-100ep-seed3",
+        "K=15 rho=0.1": "active-inference-plus-select-100ep-seed3",
+        "K=20 rho=1": "active-inference-plus-select-rho-100ep-seed3"}  # the rho it chose
+    assert known["K=15 rho=0.1"]["commit"] == "c0ffee"
+    assert known["K=15 rho=0.1"]["actions_sha256"] == "ab"
+    (out / "cells" / "active-inference-plus-select-rho-100ep-seed3.json").unlink()
     store("active-inference-plus-long", model_sha256=trained_first)
-    assert "20" in _known_evaluations(out, plus, protocol, folder)
+    assert "K=20 rho=0.1" in _known_evaluations(out, plus, protocol, folder)
     keep(2.0)  # the folder retrained since: its evaluations are of another model
-    assert "20" not in _known_evaluations(out, plus, protocol, folder)
+    assert "K=20 rho=0.1" not in _known_evaluations(out, plus, protocol, folder)
     store("active-inference-plus-long")  # a cell from before fingerprints: taken as it is
     for unusable in ({"evaluation_protocol": 1}, {"model": "models/another"},
                      {"evaluation_from": {"cell": "x", "commit": None}}):
         store("active-inference-plus-select", horizon_selection={"horizon": 15}, **unusable)
-        assert list(_known_evaluations(out, plus, protocol, folder)) == ["20"], unusable
+        assert list(_known_evaluations(out, plus, protocol, folder)) == ["K=20 rho=0.1"], \
+            unusable
     store("active-inference-plus")  # the long cell's own stored evaluation is not another's
     long = Cell("mountain-car", "active-inference-plus-long", 100, 3)
     assert {k: v["cell"] for k, v in _known_evaluations(out, long, protocol, folder).items()} \
-        == {"15": "active-inference-plus-100ep-seed3"}
+        == {"K=15 rho=0.1": "active-inference-plus-100ep-seed3"}
     paper = Cell("mountain-car", "active-inference", 100, 3)  # K=30 D=3: another tree
     assert _known_evaluations(out, paper, protocol, folder) == {}
 
@@ -274,6 +304,34 @@ def test_arms_sharing_models_must_train_alike():
     with pytest.raises(ValueError, match="share models .* but train differently"):
         _source_folder(pathlib.Path("/nonexistent"),
                        Cell("mountain-car", "active-inference-plus", 100, 0), unlike)
+
+
+def test_a_cell_that_chose_rho_acts_and_replays_with_it(tmp_path, capsys, monkeypatch):
+    import dataclasses
+
+    from testbed.experiment import PROTOCOLS, Cell, compute_cell, store_cell
+    from training.agent import ActiveInferenceAgent
+
+    smoke = PROTOCOLS["mountain-car", "smoke"]
+    arms = dict(smoke.active_inference)
+    name = "active-inference-plus-select-rho"
+    arms[name] = dataclasses.replace(arms[name], horizons=(3,), rhos=(2.5,), model_of=None)
+    protocol = dataclasses.replace(smoke, active_inference=arms)
+    planned, init = [], ActiveInferenceAgent.__init__
+    monkeypatch.setattr(ActiveInferenceAgent, "__init__", lambda self, *a, **k: planned.append(
+        a[3].rho) or init(self, *a, **k))
+    result = compute_cell(Cell("mountain-car", name, 1, 0), protocol)
+    assert (result["horizon_selection"]["horizon"], result["horizon_selection"]["rho"]) == (3, 2.5)
+    assert planned == [2.5, 2.5]  # the selection's agent, then the evaluation's
+    (tmp_path / "se" / "cells").mkdir(parents=True)
+    stored = store_cell(result, tmp_path / "se", protocol)
+    replay = shlex.split(stored["replay"])
+    assert replay[replay.index("--rho") + 1] == "2.5" and replay[replay.index("--K") + 1] == "3"
+    capsys.readouterr()
+    with contextlib.chdir(tmp_path):
+        assert main(replay[1:]) == 0
+    replayed = json.loads((tmp_path / f"runs/replay/{name}-1ep-seed0/run-summary.json").read_text())
+    assert replayed["actions_sha256"] == stored["actions_sha256"]  # it planned with rho 2.5
 
 
 def test_an_evaluation_fingerprints_every_action_it_took():
@@ -674,7 +732,7 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert main([*base, "--seeds", "3", "--report"]) == 0
     printed = capsys.readouterr().out
     row = f"| dqn-state | 2 | 0 | {cell['success_rate']:.2f} | {cell['success_rate']:.3f} |"
-    assert row in printed and "1 of 36 cells (6 arms x 2 budgets x 3 seeds)" in printed
+    assert row in printed and "1 of 42 cells (7 arms x 2 budgets x 3 seeds)" in printed
     assert row in (out / "results.md").read_text()  # rebuilt, and no cell was run
     assert [p.name for p in (out / "cells").glob("*.json")] == ["dqn-state-2ep-seed0.json"]
     reader_gone = subprocess.Popen(  # as ``testbed ... --report | head -0``
@@ -691,13 +749,13 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     assert json.loads((out / "experiment.json").read_text())["seeds"] == 3  # kept, not cut
     capsys.readouterr()
     assert main([*base, "--report"]) == 0  # the folder's own seed count, not a default of 10
-    assert "2 of 36 cells (6 arms x 2 budgets x 3 seeds)" in capsys.readouterr().out
+    assert "2 of 42 cells (7 arms x 2 budgets x 3 seeds)" in capsys.readouterr().out
     for extra in (["--agents", "dqn-state"], ["--budgets", "2"], ["--only-seeds", "0"],
                   ["--workers", "2"], ["--ray"], ["--device", "cpu"], ["--quiet"]):
         assert main([*base, "--report", *extra]) == 0  # said, not silently dropped
         captured = capsys.readouterr()
         assert f"stored cell; {extra[0]} (which choose what to run) are ignored" in captured.err
-        assert "2 of 36 cells" in captured.out
+        assert "2 of 42 cells" in captured.out
     assert main([*base, "--ray", "--workers", "2"]) == 2
     assert "give one of them" in capsys.readouterr().err
     with pytest.raises(SystemExit):  # an empty shell variable, not every arm
@@ -710,7 +768,7 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
     printed = capsys.readouterr().out
     assert ("2 cells left out: outside the mountain-car smoke grid (an arm, budget or seed it no "
             "longer has): dqn-gone-2ep-seed0, dqn-state-5ep-seed0") in printed
-    assert "2 of 36 cells" in printed and "dqn-gone" not in (out / "results.md").read_text()
+    assert "2 of 42 cells" in printed and "dqn-gone" not in (out / "results.md").read_text()
     assert len(json.loads((out / "results.json").read_text())["cells"]) == 2
 
 
