@@ -120,7 +120,8 @@ def arm_of(cell_name: str) -> str:
 
 
 def how_produced(cell: dict) -> tuple[str, str]:
-    """Where a cell's model and its evaluation came from, named by the source cell's arm."""
+    """Where a cell's model, its evaluation and any selection scores it copied came from,
+    named by the source cell's arm."""
     model = (f"the `{arm_of(cell['model_from'])}` cell's" if cell.get("model_from")
              else "its own")
     if cell.get("evaluation_from"):
@@ -129,6 +130,12 @@ def how_produced(cell: dict) -> tuple[str, str]:
         evaluation = "acted again (protocol 2)"
     else:
         evaluation = "acted"
+    selection = cell.get("horizon_selection", {})
+    if selection.get("scores_from"):
+        arms = sorted({arm_of(origin["cell"]) for origin in selection["scores_from"].values()})
+        evaluation += (f"; {len(selection['scores_from'])} of {len(selection['scores'])} "
+                       f"selection trees copied from the {', '.join(f'`{a}`' for a in arms)} "
+                       "cell")
     return model, evaluation
 
 

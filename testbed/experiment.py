@@ -369,13 +369,17 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
             PlannerConfig(**{**arm.planner, "horizon": horizon, "rho": rho}), seed=cell.seed,
             metric=metric, device=device)
 
-    selection = _choose_tree(env, planning_with, arm, say) if arm.horizons or arm.rhos else None
+    def acted_here(known: dict) -> dict:  # another device type's rounding may act otherwise
+        return {tree: scores for tree, scores in known.items()
+                if scores.get("device", "cpu") == torch.device(device).type}
+
+    selection = (_choose_tree(env, planning_with, arm, say,
+                              acted_here((reused or {}).get("selections", {})))
+                 if arm.horizons or arm.rhos else None)
     horizon, rho = chosen_tree(selection, arm.planner)
     agent = planning_with(horizon, rho)
     demonstration = evaluation.imagined_episode(model, observations, actions, seed=cell.seed)
-    known = (reused or {}).get("evaluations", {}).get(tree_key(horizon, rho))
-    if known and known.get("device", "cpu") != torch.device(device).type:
-        known = None  # it acted on another device type, so possibly otherwise
+    known = acted_here((reused or {}).get("evaluations", {})).get(tree_key(horizon, rho))
     if known:
         say(f"{tree_key(horizon, rho)}: {known['cell']} evaluated this model so (same "
             "preference, starts and agent seed), so its scores are this cell's")
@@ -409,15 +413,19 @@ def chosen_tree(selection: dict | None, planner: dict) -> tuple[int, float]:
     return (selection.get("horizon", planner["horizon"]), selection.get("rho", planner["rho"]))
 
 
-def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> dict:
+def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=_silent,
+                 known: dict | None = None) -> dict:
     """Each K of ``arm.horizons`` with each rho of ``arm.rhos`` (the planner's, where the arm
     lists none) acting on ``arm.selection_episodes`` starts of their own (seeds from
     SELECTION_SEED, apart from the evaluation's); the chosen tree has the most successes,
-    then the fewest steps, then the shorter horizon, then the rho listed first. Returns the
-    scores (by K alone for an arm that chooses only K, as such cells were first stored) and
-    the choice (with ``rho`` for an arm that chooses it)."""
+    then the fewest steps, then the shorter horizon, then the rho listed first. A tree in
+    ``known`` (:func:`_known_selections`) is not acted again: its scores are copied and their
+    origin kept under ``scores_from``. Returns the scores (by K alone for an arm that chooses
+    only K, as such cells were first stored) and the choice (with ``rho`` for an arm that
+    chooses it)."""
     horizons, rhos = arm.horizons or (arm.planner["horizon"],), arm.rhos or (arm.planner["rho"],)
     trees = [(horizon, rho) for horizon in horizons for rho in rhos]
+    known = known or {}
 
     def named(tree):  # by K alone where the arm chooses only K
         return tree_key(*tree) if arm.rhos else f"K={tree[0]}"
@@ -425,8 +433,14 @@ def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> di
     say(f"choosing K among {', '.join(map(str, horizons))}"
         + (f" and rho among {', '.join(f'{rho:g}' for rho in rhos)}" if arm.rhos else "")
         + f" on {_episodes(arm.selection_episodes)} apart from the evaluation's")
-    scores = {}
+    scores, copied = {}, {}
     for tree in trees:
+        if tree_key(*tree) in known:
+            origin = known[tree_key(*tree)]
+            scores[tree] = {key: origin[key] for key in EVALUATION_SCORES}
+            copied[tree] = {key: origin[key] for key in ("cell", "commit")}
+            say(f"{named(tree)}: {origin['cell']} acted these starts with this model so")
+            continue
         agent = planning_with(*tree)
         scores[tree] = _evaluate(env, agent.act, arm.selection_episodes,
                                  base_seed=SELECTION_SEED, reset=agent.reset)
@@ -436,10 +450,15 @@ def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=_silent) -> di
     say("; ".join(f"{named(tree)}: success {score['success_rate']:.2f} in "
                   f"{score['mean_steps']:.0f} steps" for tree, score in scores.items())
         + f"; planning with {named(chosen)}")
+
+    def stored_name(tree):
+        return tree_key(*tree) if arm.rhos else str(tree[0])
+
     return {"horizon": chosen[0], **({"rho": chosen[1]} if arm.rhos else {}),
             "episodes": arm.selection_episodes, "seed": SELECTION_SEED,
-            "scores": {(tree_key(*tree) if arm.rhos else str(tree[0])): score
-                       for tree, score in scores.items()}}
+            "scores": {stored_name(tree): score for tree, score in scores.items()},
+            **({"scores_from": {stored_name(tree): origin for tree, origin in copied.items()}}
+               if copied else {})}
 
 
 def _pack_model(folder: pathlib.Path) -> dict:
@@ -753,12 +772,14 @@ def _trains_alike(arm: ActiveInferenceArm, other: ActiveInferenceArm) -> bool:
 
 def kept_source_model(out: pathlib.Path, cell: Cell, protocol: Protocol) -> dict | None:
     """:func:`_source_folder`'s cell (``cell``) and files (``files``, name -> base64), which
-    travel to any worker, with :func:`_known_evaluations` of it (``evaluations``)."""
+    travel to any worker, with :func:`_known_evaluations` (``evaluations``) and
+    :func:`_known_selections` (``selections``) of it."""
     folder = _source_folder(out, cell, protocol)
     if folder is None:
         return None
     return {"cell": folder.name, "files": _pack_model(folder),
-            "evaluations": _known_evaluations(out, cell, protocol, folder)}
+            "evaluations": _known_evaluations(out, cell, protocol, folder),
+            "selections": _known_selections(out, cell, protocol, folder)}
 
 
 def model_fingerprint(folder: pathlib.Path) -> str:
@@ -775,33 +796,63 @@ def model_fingerprint(folder: pathlib.Path) -> str:
     return digest.hexdigest()
 
 
-def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
-                       folder: pathlib.Path) -> dict:
-    """:func:`tree_key` of K and rho -> the scores and name (``cell``) of a stored evaluation
-    that planned with the model in ``folder`` as ``cell``'s arm would at that K and rho: the
-    same model and preference, tree but for K and rho, starts and agent seed take the same
-    actions, so the cell need not act them again, on the same device type (``device``;
-    another's rounding can tip a close decision). Evaluations of protocol 1, or themselves
-    copied, do not count."""
+def _planned_alike(out: pathlib.Path, cell: Cell, protocol: Protocol, folder: pathlib.Path):
+    """The stored cells of other arms (with their arm) that planned with the model in
+    ``folder`` under protocol 2, with a tree that is ``cell``'s arm's but for K and rho: at
+    the same K and rho, starts and agent seed they take the same actions as ``cell`` would."""
     arm = protocol.active_inference[cell.agent]
     model, fingerprint = str(folder.relative_to(out)), model_fingerprint(folder)
-    known = {}
     for name, other in sorted(protocol.active_inference.items()):
         stored = _stored(out, Cell(cell.task, name, cell.budget, cell.seed))
         if (name == cell.agent or stored is None or stored.get("model") != model
                 # the folder retrained since (a cell stored before fingerprints lacks one)
                 or stored.get("model_sha256", fingerprint) != fingerprint
-                or evaluated_before_resets(stored) or "evaluation_from" in stored
-                or not all(key in stored for key in EVALUATION_SCORES)):
+                or evaluated_before_resets(stored)):
+            continue
+        free = {"horizon": None, "rho": None}
+        if {**other.planner, **free} == {**arm.planner, **free}:
+            yield other, stored
+
+
+def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
+                       folder: pathlib.Path) -> dict:
+    """:func:`tree_key` of K and rho -> the scores, name (``cell``), commit and device type
+    (``device``; another's rounding can tip a close decision) of a stored evaluation that
+    planned as ``cell`` would at that K and rho (:func:`_planned_alike`), so the cell need not
+    act it again. Evaluations of protocol 1, or themselves copied, do not count."""
+    known = {}
+    for other, stored in _planned_alike(out, cell, protocol, folder):
+        if "evaluation_from" in stored or not all(key in stored for key in EVALUATION_SCORES):
             continue
         horizon, rho = chosen_tree(stored.get("horizon_selection"), other.planner)
-        tree = {"horizon": horizon, "rho": rho}
-        if {**other.planner, **tree} == {**arm.planner, **tree}:
-            known.setdefault(tree_key(horizon, rho), {
-                "cell": _cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
-                "device": stored.get("device", {}).get("type", "cpu"),  # before: all on the CPU
-                **{key: stored[key] for key in EVALUATION_SCORES}})
+        known.setdefault(tree_key(horizon, rho), {
+            **_origin(stored), **{key: stored[key] for key in EVALUATION_SCORES}})
     return known
+
+
+def _known_selections(out: pathlib.Path, cell: Cell, protocol: Protocol,
+                      folder: pathlib.Path) -> dict:
+    """As :func:`_known_evaluations`, for the trees another arm's horizon selection acted on
+    the same starts (episodes and seed) as ``cell``'s arm would; scores it copied do not
+    count."""
+    arm, known = protocol.active_inference[cell.agent], {}
+    for other, stored in _planned_alike(out, cell, protocol, folder):
+        selection = stored.get("horizon_selection") or {}
+        if (selection.get("episodes"), selection.get("seed")) != (arm.selection_episodes,
+                                                                  SELECTION_SEED):
+            continue
+        for key, score in selection.get("scores", {}).items():
+            # an arm choosing only K names its scores by K alone, at its planner's rho
+            tree = key if key.startswith("K=") else tree_key(int(key), other.planner["rho"])
+            if key not in selection.get("scores_from", {}):
+                known.setdefault(tree, {**_origin(stored), **score})
+    return known
+
+
+def _origin(stored: dict) -> dict:
+    """Where copied scores come from: the stored cell's name, commit and device type."""
+    return {"cell": _cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
+            "device": stored.get("device", {}).get("type", "cpu")}  # before: all on the CPU
 
 
 def replay_command(cell: Cell, protocol: Protocol, model: pathlib.Path,

@@ -180,6 +180,20 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         for horizon in ("3", "4"):
             assert selection["scores"][f"K={horizon} rho=0.1"] == \
                 select["horizon_selection"]["scores"][horizon]
+        # the select arm acted those starts: copied, not acted again; rho=1 was acted
+        assert selection["scores_from"] == {
+            f"K={horizon} rho=0.1": {"cell": f"active-inference-plus-select-1ep-seed{seed}",
+                                     "commit": select["provenance"]["commit"]}
+            for horizon in (3, 4)}
+        if seed == 1:  # acting them again takes the same actions as the copied scores say
+            cell = Cell("mountain-car", "active-inference-plus-select-rho", 1, 1)
+            model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
+            assert sorted(model["selections"]) == ["K=3 rho=0.1", "K=4 rho=0.1"]
+            elsewhere = {t: {**s, "device": "elsewhere"} for t, s in model["selections"].items()}
+            acted = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"],
+                                 {**model, "selections": elsewhere})["horizon_selection"]
+            assert "scores_from" not in acted
+            assert acted["scores"] == selection["scores"]
         order = [(3, 0.1), (3, 1.0), (4, 0.1), (4, 1.0)]
         best = min(order, key=lambda tree: (-selection["scores"][f"K={tree[0]} rho={tree[1]:g}"][
             "success_rate"], selection["scores"][f"K={tree[0]} rho={tree[1]:g}"]["mean_steps"],
@@ -234,23 +248,26 @@ def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
     assert {k: reused[k] for k in compared} == {k: own[k] for k in compared}
 
 
+def _keep_model(folder: pathlib.Path, weight: float = 1.0) -> str:
+    """A stand-in kept model (its weights and preference) in ``folder``; its fingerprint."""
+    from testbed.experiment import model_fingerprint
+    from training.trainer import FORMAT_VERSION
+
+    folder.mkdir(parents=True, exist_ok=True)
+    torch.save({"format_version": FORMAT_VERSION, "model": {"w": torch.full((2,), weight)}},
+               folder / "checkpoint.pt")
+    (folder / "preference.json").write_text("{}")
+    return model_fingerprint(folder)
+
+
 def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_is_copied(
         tmp_path):
-    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations, model_fingerprint
-    from training.trainer import FORMAT_VERSION
+    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations
 
     protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
     (out / "cells").mkdir()
     folder = out / "models" / "active-inference-plus-100ep-seed3"
-    folder.mkdir(parents=True)
-
-    def keep(weight):  # the kept model: its weights and preference
-        torch.save({"format_version": FORMAT_VERSION, "model": {"w": torch.full((2,), weight)}},
-                   folder / "checkpoint.pt")
-        (folder / "preference.json").write_text("{}")
-        return model_fingerprint(folder)
-
-    trained_first = keep(1.0)
+    trained_first = _keep_model(folder)
     scores = {"success_rate": 0.5, "mean_return": -150.0, "mean_steps": 150.0,
               "actions_sha256": "ab"}
 
@@ -275,7 +292,7 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
     (out / "cells" / "active-inference-plus-select-rho-100ep-seed3.json").unlink()
     store("active-inference-plus-long", model_sha256=trained_first)
     assert "K=20 rho=0.1" in _known_evaluations(out, plus, protocol, folder)
-    keep(2.0)  # the folder retrained since: its evaluations are of another model
+    _keep_model(folder, 2.0)  # the folder retrained since: its evaluations are of another model
     assert "K=20 rho=0.1" not in _known_evaluations(out, plus, protocol, folder)
     store("active-inference-plus-long")  # a cell from before fingerprints: taken as it is
     for unusable in ({"evaluation_protocol": 1}, {"model": "models/another"},
@@ -289,6 +306,50 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
         == {"K=15 rho=0.1": "active-inference-plus-100ep-seed3"}
     paper = Cell("mountain-car", "active-inference", 100, 3)  # K=30 D=3: another tree
     assert _known_evaluations(out, paper, protocol, folder) == {}
+
+
+def test_only_selection_scores_acted_on_the_same_starts_with_the_same_model_are_copied(
+        tmp_path):
+    from testbed.experiment import PROTOCOLS, Cell, _known_selections
+
+    protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
+    (out / "cells").mkdir()
+    folder = out / "models" / "active-inference-plus-10ep-seed4"
+    _keep_model(folder)
+
+    def score(success):
+        return {"success_rate": success, "mean_return": -100.0, "mean_steps": 100.0,
+                "actions_sha256": f"{success}"}
+
+    def store(agent, **selection):
+        cell = {"task": "mountain-car", "agent": agent, "budget": 10, "seed": 4,
+                **score(1.0), "evaluation_protocol": 2,
+                "model": "models/active-inference-plus-10ep-seed4",
+                "provenance": {"commit": "c0ffee"},
+                "horizon_selection": {"horizon": 15, "episodes": 8, "seed": 2_000_000,
+                                      **selection}}
+        (out / "cells" / f"{agent}-10ep-seed4.json").write_text(json.dumps(cell))
+
+    select_rho = Cell("mountain-car", "active-inference-plus-select-rho", 10, 4)
+    store("active-inference-plus-select", scores={"15": score(0.5), "20": score(0.25)})
+    known = _known_selections(out, select_rho, protocol, folder)
+    assert {tree: scores["success_rate"] for tree, scores in known.items()} == {
+        "K=15 rho=0.1": 0.5, "K=20 rho=0.1": 0.25}  # by K alone: at the select arm's rho
+    assert known["K=15 rho=0.1"]["cell"] == "active-inference-plus-select-10ep-seed4"
+    assert known["K=15 rho=0.1"]["commit"] == "c0ffee"
+    assert known["K=15 rho=0.1"]["device"] == "cpu"
+    store("active-inference-plus-select", scores={"15": score(0.5)}, episodes=4)
+    assert _known_selections(out, select_rho, protocol, folder) == {}  # other starts
+    store("active-inference-plus-select", scores={"15": score(0.5)}, seed=7)
+    assert _known_selections(out, select_rho, protocol, folder) == {}
+    # the select arm finds select-rho's acted scores, but not those it copied itself
+    select = Cell("mountain-car", "active-inference-plus-select", 10, 4)
+    store("active-inference-plus-select-rho",
+          scores={"K=15 rho=0.1": score(0.5), "K=15 rho=1": score(1.0)},
+          scores_from={"K=15 rho=0.1": {"cell": "x", "commit": None}})
+    assert list(_known_selections(out, select, protocol, folder)) == ["K=15 rho=1"]
+    paper = Cell("mountain-car", "active-inference", 10, 4)  # K=30 D=3: another tree
+    assert _known_selections(out, paper, protocol, folder) == {}
 
 
 def test_arms_sharing_models_must_train_alike():

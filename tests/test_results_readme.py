@@ -24,6 +24,11 @@ def test_cells_are_grouped_by_code_model_and_evaluation_and_protocol_1_is_left_o
     store("active-inference-plus-select", 0, 0,
           model_from="active-inference-plus-100ep-seed0",
           evaluation_from={"cell": "active-inference-plus-long-100ep-seed0", "commit": "x"})
+    store("active-inference-plus-select-rho", 0, 10,
+          model_from="active-inference-plus-100ep-seed0", horizon_selection={
+              "scores": {"K=15 rho=0.1": {}, "K=15 rho=1": {}},
+              "scores_from": {"K=15 rho=0.1": {"cell": "active-inference-plus-select-100ep-seed0",
+                                               "commit": "x"}}})
     store("active-inference-plus", 2, 40, evaluation_protocol=1)  # waits: left out
 
     rows = script["runs_table"](tmp_path).splitlines()[2:]
@@ -34,6 +39,9 @@ def test_cells_are_grouped_by_code_model_and_evaluation_and_protocol_1_is_left_o
         "cell's | acted | 25 | not committed |",
         "| `active-inference-plus-select` | 100 | 0 | abcdef0 | the `active-inference-plus` "
         "cell's | copied from the `active-inference-plus-long` cell | 0 | not committed |",
+        "| `active-inference-plus-select-rho` | 100 | 0 | abcdef0 | the "
+        "`active-inference-plus` cell's | acted; 1 of 2 selection trees copied from the "
+        "`active-inference-plus-select` cell | 10 | not committed |",
     ]
 
 
