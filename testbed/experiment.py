@@ -1377,43 +1377,46 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
     span = 1.0 if key == "success" or not means else max(float(np.ptp(means)), 1.0)
     near = 0.06 * span  # labels closer than this on the value axis would overlap
     agents = sorted({r["agent"] for r in rows})
-    last_budget = max((r["budget"] for r in rows), default=0)
+    all_budgets = sorted({r["budget"] for r in rows})
+    last_budget = max(all_budgets, default=0)
     for position, agent in enumerate(agents):
-        mine = [r for r in rows if r["agent"] == agent]
+        mine = {r["budget"]: r for r in rows if r["agent"] == agent}
         # arms side by side at each budget (a few percent apart on the log axis), so that
         # equal scores and overlapping spreads stay readable as separate bars
         dodge = 10 ** (0.025 * (position - (len(agents) - 1) / 2))
-        budgets = np.array([r["budget"] for r in mine]) * dodge
-        mean = np.array([r[f"{key}_mean"] for r in mine])
-        spread = np.array([r[f"{key}_std"] for r in mine])
+        budgets = np.array(all_budgets) * dodge
+        # a budget the arm has not run is NaN: its line breaks there rather than bridging it
+        mean = np.array([mine[b][f"{key}_mean"] if b in mine else np.nan for b in all_budgets])
+        spread = np.array([mine[b][f"{key}_std"] if b in mine else np.nan for b in all_budgets])
         low, high = mean - spread, mean + spread
         if key == "success":  # a rate's spread stops at 0 and 1, where seeds split 0 / 1
             low, high = np.clip(low, 0, 1), np.clip(high, 0, 1)
         bars = axis.errorbar(budgets, mean, yerr=[mean - low, high - mean], marker="o",
                              capsize=3, elinewidth=1, label=agent)
         colour = bars.lines[0].get_color()
-        for row, x, value in zip(mine, budgets, mean, strict=True):  # a partial grid says so
-            if row["seeds"] < most_seeds:
-                labelled = labels_at.setdefault(row["budget"], [])
-                close = [other for other in labelled if abs(value - other) < near]
-                labelled.append(value)
-                # stacked a line apart from the first close label's point (not from its own,
-                # which may lie a little below), upwards or, near the top, downwards
-                anchor, stacked = (close[0] if close else value), len(close)
-                rise = (-12 - 12 * stacked if key == "success" and anchor > 0.8
-                        else 4 + 12 * stacked)  # 12 points a line: 8-point text and a gap
-                # left of a point at the largest budget, or it runs out of the axes
-                leftwards = row["budget"] == last_budget
-                axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
-                              (x, anchor), textcoords="offset points",
-                              xytext=(-5 if leftwards else 5, rise),
-                              ha="right" if leftwards else "left", fontsize=8, color=colour,
-                              # over the lines that cross it, readable
-                              bbox=dict(boxstyle="square,pad=0.1", facecolor="white",
-                                        edgecolor="none", alpha=0.8))
+        for budget, x, value in zip(all_budgets, budgets, mean, strict=True):
+            row = mine.get(budget)
+            if row is None or row["seeds"] >= most_seeds:  # a partial point says so
+                continue
+            labelled = labels_at.setdefault(row["budget"], [])
+            close = [other for other in labelled if abs(value - other) < near]
+            labelled.append(value)
+            # stacked a line apart from the first close label's point (not from its own,
+            # which may lie a little below), upwards or, near the top, downwards
+            anchor, stacked = (close[0] if close else value), len(close)
+            rise = (-12 - 12 * stacked if key == "success" and anchor > 0.8
+                    else 4 + 12 * stacked)  # 12 points a line: 8-point text and a gap
+            # left of a point at the largest budget, or it runs out of the axes
+            leftwards = row["budget"] == last_budget
+            axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
+                          (x, anchor), textcoords="offset points",
+                          xytext=(-5 if leftwards else 5, rise),
+                          ha="right" if leftwards else "left", fontsize=8, color=colour,
+                          # over the lines that cross it, readable
+                          bbox=dict(boxstyle="square,pad=0.1", facecolor="white",
+                                    edgecolor="none", alpha=0.8))
     axis.set_xscale("log")
-    budgets_run = sorted({r["budget"] for r in rows})  # plain numbers, not 2x10^0
-    axis.set_xticks(budgets_run, [f"{budget:,}" for budget in budgets_run])
+    axis.set_xticks(all_budgets, [f"{budget:,}" for budget in all_budgets])  # not 2x10^0
     axis.xaxis.set_minor_locator(matplotlib.ticker.NullLocator())
     if key == "success":
         axis.set_ylim(-0.05, 1.05)

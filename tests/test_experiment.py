@@ -1045,6 +1045,31 @@ def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypat
         assert first != second and abs(first / second - 1) < 0.2  # beside, near its budget
 
 
+def test_the_figure_breaks_an_arms_line_at_a_budget_it_has_not_run(tmp_path, monkeypatch):
+    import matplotlib.figure
+
+    from testbed.experiment import write_figure
+
+    drawn = {}
+    save = matplotlib.figure.Figure.savefig
+
+    def recording_savefig(figure, *args, **kwargs):
+        axis = figure.axes[0]
+        drawn.update({container.get_label(): container.lines[0].get_ydata()
+                      for container in axis.containers})
+        return save(figure, *args, **kwargs)
+
+    monkeypatch.setattr(matplotlib.figure.Figure, "savefig", recording_savefig)
+    cells = [{"agent": agent, "budget": budget, "seed": 0, "success_rate": 0.5,
+              "mean_return": -100.0}
+             for agent, budgets in (("dqn-state", (10, 100, 1000)), ("dqn-stack4", (10, 1000)))
+             for budget in budgets]
+    write_figure(cells, tmp_path / "figure.png", "mountain-car")
+    assert list(drawn["dqn-state"]) == [0.5, 0.5, 0.5]
+    gapped = drawn["dqn-stack4"]  # no point at 100, so no line from 10 to 1,000
+    assert gapped[0] == gapped[2] == 0.5 and np.isnan(gapped[1])
+
+
 def _recorded_labels(monkeypatch) -> list:
     """Filled, as each figure is saved, with its labels' rendered boxes, each beside the
     box of the axes."""
