@@ -915,8 +915,8 @@ def cmd_demo(args) -> None:
         parsed.run(parsed)
     summary = json.loads((out / "run-summary.json").read_text())
     print(f"demo: success rate {summary['success_rate']:.2f} over {summary['episodes']} "
-          f"episodes of {env_id} (the paper's target is 0.9; README, 'Acting by active inference')")
-    # the longer training that met the 90% target (README, "Leaving the valley from rest")
+          f"episodes of {env_id} (the paper's target is 0.9; docs/planning.md)")
+    # the longer training that met the 90% target (docs/planning.md, "Leaving the valley from rest")
     planner = " --risk-metric whitened --K 15 --D 6" if args.variant == "zero-velocity" else ""
     print(f"full protocol: testbed generate {env_id} --episodes 100 --policy switching --out "
           f"data/mc && testbed train {env_id} --data data/mc --out runs/mc --preset cpu "

@@ -45,7 +45,7 @@ TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDisc
 @dataclasses.dataclass(frozen=True)
 class ActiveInferenceArm:
     """How one active-inference agent is trained and plans: the paper's arm, or one with
-    this project's departures (README, "Leaving the valley from rest")."""
+    this project's departures (docs/planning.md, "Leaving the valley from rest")."""
 
     train_preset: str  # the model's training preset
     train_steps: int | None  # optimiser steps (a count, not minutes: cells are reproducible)
@@ -94,7 +94,7 @@ PLUS_ARM = ActiveInferenceArm("cpu", 10_000, {**MOUNTAIN_CAR_PLANNER, "horizon":
 #: on four starts (results/protocol-1.md, "Why seeds fail"); the same models choosing
 #: between the two horizons on their own starts, apart from the evaluation's; and choosing
 #: the ambiguity's weight as well, the paper's rho or 1 (no one rho suits every model:
-#: README, "What the grid shows", 10,000 episodes)
+#: docs/experiment.md, "What the grid shows", 10,000 episodes)
 MOUNTAIN_CAR_ARMS = {
     "active-inference": ActiveInferenceArm("cpu", 6000, MOUNTAIN_CAR_PLANNER),
     "active-inference-plus": PLUS_ARM,

@@ -1,9 +1,11 @@
-"""The README's links within itself lead somewhere."""
+"""The README's and the docs' links lead somewhere: a file that exists, a heading it has."""
 
 import pathlib
 import re
 
-README = pathlib.Path(__file__).resolve().parent.parent / "README.md"
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md")),
+         *sorted((ROOT / "results").glob("*.md"))]
 
 
 def github_anchor(heading: str) -> str:
@@ -11,13 +13,49 @@ def github_anchor(heading: str) -> str:
     return re.sub(r"[^\w\- ]", "", heading.strip().lower()).replace(" ", "-")
 
 
-def test_every_link_to_a_readme_section_names_a_heading():
-    text = README.read_text()
-    headings = {github_anchor(line.lstrip("#")) for line in text.splitlines()
-                if line.startswith("#")}
-    links = re.findall(r"\]\(#([^)]+)\)", text)
-    assert len(links) >= 10  # the contents line at least
-    assert sorted(set(links) - headings) == []
+def headings(page: pathlib.Path) -> set[str]:
+    """The anchors of a page's headings, outside fenced code."""
+    anchors, fenced = set(), False
+    for line in page.read_text().splitlines():
+        if line.startswith("```"):
+            fenced = not fenced
+        elif line.startswith("#") and not fenced:
+            anchors.add(github_anchor(line.lstrip("#")))
+    return anchors
+
+
+def local_links(page: pathlib.Path) -> list[tuple[pathlib.Path, str]]:
+    """(target file, anchor or '') of every relative markdown link on a page."""
+    links = []
+    for target in re.findall(r"\]\(([^)\s]+)\)", page.read_text()):
+        if re.match(r"[a-z]+://", target):
+            continue
+        path, _, anchor = target.partition("#")
+        links.append(((page.parent / path).resolve() if path else page, anchor))
+    return links
+
+
+def test_every_relative_link_names_a_file_and_a_heading_it_has():
+    broken = []
+    for page in PAGES:
+        for target, anchor in local_links(page):
+            if not target.exists():
+                broken.append(f"{page.name}: {target} does not exist")
+            elif anchor and target.suffix == ".md" and anchor not in headings(target):
+                broken.append(f"{page.name}: {target.name} has no heading #{anchor}")
+    assert broken == []
+
+
+def test_the_readme_links_its_sections_and_every_docs_page():
+    readme_links = local_links(ROOT / "README.md")
+    assert sum(target == ROOT / "README.md" for target, _ in readme_links) >= 10
+    linked = {target for target, _ in readme_links}
+    assert sorted(p.name for p in (ROOT / "docs").glob("*.md") if p not in linked) == []
+
+
+def test_every_docs_page_links_back_to_the_readme():
+    for page in (ROOT / "docs").glob("*.md"):
+        assert (ROOT / "README.md", "") in local_links(page), page.name
 
 
 def test_the_anchor_follows_githubs_rule():
