@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The README's warehouse table from nothing: 20 demonstrator episodes with 20% random actions,
+# The warehouse table of docs/planning.md from nothing: 20 demonstrator episodes with 20% random actions,
 # a cpu-preset model with an LSTM transition trained for a fixed number of steps, then
 # scripts/evaluate_warehouse.py (random, demonstrator, active inference at H = 10, 25, 55 and
 # rho = 1e-4, 1e3, 1e6).

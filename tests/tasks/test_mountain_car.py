@@ -69,7 +69,7 @@ def test_energy_pumping_demonstrator_reaches_the_goal_within_200_steps(start):
 
 def test_switching_random_agent_succeeds_about_as_often_as_on_gymnasiums_continuous_car():
     """Gymnasium's MountainCarContinuous with actions +-1 lets this agent reach the top in
-    52% of 200-step episodes (README); the calibrated car should be comparable."""
+    52% of 200-step episodes (docs/tasks.md); the calibrated car should be comparable."""
     env = gym.make("testbed/MountainCar-v1", obs_mode="state")
     successes = 0
     for episode in range(100):
