@@ -1398,7 +1398,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
             row = mine.get(budget)
             if row is None or row["seeds"] >= most_seeds:  # a partial point says so
                 continue
-            labelled = labels_at.setdefault(row["budget"], [])
+            labelled = labels_at.setdefault(budget, [])
             close = [other for other in labelled if abs(value - other) < near]
             labelled.append(value)
             # stacked a line apart from the first close label's point (not from its own,
@@ -1407,7 +1407,7 @@ def write_figure(results: list[dict], path: pathlib.Path, task: str) -> None:
             rise = (-12 - 12 * stacked if key == "success" and anchor > 0.8
                     else 4 + 12 * stacked)  # 12 points a line: 8-point text and a gap
             # left of a point at the largest budget, or it runs out of the axes
-            leftwards = row["budget"] == last_budget
+            leftwards = budget == last_budget
             axis.annotate(f"{row['seeds']} seed{'s' * (row['seeds'] > 1)}",
                           (x, anchor), textcoords="offset points",
                           xytext=(-5 if leftwards else 5, rise),
