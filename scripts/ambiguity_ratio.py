@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import tasks
+import tasks  # noqa: F401  (registers the ids)
+from testbed.episodes import record_demonstration
 from training.agent import (
     ActiveInferenceAgent,
     initial_states_from_dataset,
@@ -47,7 +48,7 @@ def first_decision_spread(env_id: str, run, first_belief: str, draws: int, posit
         initial_states = initial_states_from_dataset(model, data)
     variances, entropies = [], []
     for draw in range(draws):
-        observations, actions, _ = tasks.record_demonstration(gym.make(env_id),
+        observations, actions, _ = record_demonstration(gym.make(env_id),
                                                                seed=10_000 + draw)
         torch.manual_seed(draw)
         preference = preference_from_demonstration(model, observations, actions)

@@ -24,7 +24,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-import tasks
+import tasks  # noqa: F401  (registers the ids)
+from testbed.episodes import record_demonstration, run_episode
 from training.agent import ActiveInferenceAgent, preference_from_demonstration
 from training.planner import PlannerConfig
 from training.trainer import load_model
@@ -36,17 +37,19 @@ def _mean(values) -> float:
     return float(values[np.isfinite(values)].mean()) if np.isfinite(values).any() else float("nan")
 
 
-def run_episode(env, act, seed: int, steps: int, push_at: int, push_yaw: float) -> dict:
-    observation, info = env.reset(seed=seed)
+def push_episode(env, act, seed: int, steps: int, push_at: int, push_yaw: float) -> dict:
     offsets, touching = [], []
-    for t in range(steps):
-        if t == push_at:
-            env.unwrapped.push(displacement=(0.0, 0.0, push_yaw))  # the next observation shows it
-        observation, _, terminated, truncated, info = env.step(act(observation))
-        offsets.append(abs(info["aisle_offset"]) if info["aisle"] >= 0 else np.nan)
-        touching.append(info["collisions"] > 0)
-        if terminated or truncated:
-            break
+
+    def push(step, observation, action) -> None:
+        if step == push_at:  # the next observation shows it
+            env.unwrapped.push(displacement=(0.0, 0.0, push_yaw))
+
+    def measure(step) -> None:
+        offsets.append(abs(step.info["aisle_offset"]) if step.info["aisle"] >= 0 else np.nan)
+        touching.append(step.info["collisions"] > 0)
+
+    info = run_episode(env, act, seed=seed, max_steps=steps, before_step=push,
+                       on_step=measure).final_info
     offsets = np.array(offsets)
     return {"mean_offset": _mean(offsets), "in_aisle": float(np.isfinite(offsets).mean()),
             "steps_in_contact": float(np.mean(touching)),
@@ -88,15 +91,15 @@ def main(argv=None) -> int:
     env = gym.make("testbed/WarehouseDiscrete-v0", obs_mode="pixels",
                    max_episode_steps=args.steps + 1)
     model = load_model(args.run, env.observation_space, env.action_space)
-    observations, actions, _ = tasks.record_demonstration(env, seed=10_000)
+    observations, actions, _ = record_demonstration(env, seed=10_000)
     preference = preference_from_demonstration(model, observations, actions, kind="spread")
     seeds = [args.seed + e for e in range(args.episodes)]
     episode = dict(steps=args.steps, push_at=args.push_at, push_yaw=args.push_yaw)
     rng = np.random.default_rng(0)
     results = [
-        summarise("random", [run_episode(env, lambda _: int(rng.integers(3)), s, **episode)
+        summarise("random", [push_episode(env, lambda _: int(rng.integers(3)), s, **episode)
                              for s in seeds]),
-        summarise("demonstrator", [run_episode(env, lambda _: tasks.expert_action(env), s,
+        summarise("demonstrator", [push_episode(env, lambda _: tasks.expert_action(env), s,
                                                **episode) for s in seeds]),
     ]
     for rho in rhos:
@@ -106,7 +109,7 @@ def main(argv=None) -> int:
             rows = []
             for seed in seeds:
                 agent.reset()
-                rows.append(run_episode(env, agent.act, seed, **episode))
+                rows.append(push_episode(env, agent.act, seed, **episode))
             results.append(summarise(f"active inference H={horizon} D=1 N={args.samples} "
                                      f"rho={rho:g}", rows))
     for row in results:

@@ -61,12 +61,12 @@ def record_dataset(stored: dict, env_id: str, max_steps: int | None, model: path
                    work: pathlib.Path) -> pathlib.Path:
     """The cell's training data recorded again under ``work/data`` (same seed, same data)."""
     import tasks  # noqa: F401  (registers the ids)
-    from testbed import datasets
+    from testbed import datasets, generation
     from training.data import dataset_fingerprint
 
     data = work / "data"
     if not data.exists():
-        datasets.generate(data, datasets.GenerationRequest(
+        generation.generate(data, datasets.GenerationRequest(
             env_id, stored["budget"], "switching", stored["seed"], max_steps=max_steps),
             workers=1)
     expected = json.loads((model / "config.json").read_text())["dataset_fingerprint"]
@@ -83,7 +83,8 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, env_id: str, max_steps:
     median highest imagined position."""
     import gymnasium as gym
 
-    import tasks
+    import tasks  # noqa: F401  (registers the ids)
+    from testbed.episodes import record_demonstration, run_episode
     from training import agent as agents
     from training import trainer
     from training.data import action_vectors
@@ -96,7 +97,7 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, env_id: str, max_steps:
     def vectors(actions):
         return torch.as_tensor(action_vectors(np.asarray(actions), model.action_space))
 
-    observations, actions, _ = tasks.record_demonstration(env, seed=10_001)
+    observations, actions, _ = record_demonstration(env, seed=10_001)
     observations = torch.as_tensor(np.asarray(observations))
     previous = torch.cat([torch.zeros(1, model.action_size), vectors(actions)])[:len(observations)]
     demonstration = model.observe(observations[None].expand(SAMPLES, *observations.shape),
@@ -105,14 +106,12 @@ def compare(model_dir: pathlib.Path, data: pathlib.Path, env_id: str, max_steps:
     last_action = vectors(actions[-1:]).expand(SAMPLES, -1)
     rows = {"filter": [], "bayes": [], "carried": []}
     for start in range(starts):
-        observation, info = env.reset(seed=1_000_000 + start)
-        positions = [info["position"]]
-        for action in SWING:
-            _, _, terminated, truncated, info = env.step(action)
-            positions.append(info["position"])
-            if terminated or truncated:
-                break
-        positions = np.array(positions[1:])
+        swing, positions, first_observation = iter(SWING), [], []
+        run_episode(env, lambda observation, swing=swing: next(swing), seed=1_000_000 + start,
+                    max_steps=len(SWING), on_reset=lambda observation, info, kept=first_observation:
+                    kept.append(observation),
+                    on_step=lambda step, kept=positions: kept.append(step.info["position"]))
+        positions, observation = np.array(positions), first_observation[0]
         first = model.prepare_observations(torch.as_tensor(observation[None])).expand(SAMPLES, -1)
         fresh = model.posterior(torch.zeros(SAMPLES, model.state_dim),
                                 torch.zeros(SAMPLES, model.action_size), first)

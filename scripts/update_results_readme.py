@@ -1,13 +1,14 @@
-"""Copy the mountain-car experiment's committed results into README.md and results/README.md.
+"""Copy the mountain-car experiment's committed results into README.md, docs/results.md and
+results/README.md.
 
 Run after `testbed experiment sample-efficiency ... --report` has rebuilt `results.md` and
 `results.json`: it replaces the per-cell table in results/README.md, the summary between the
-`<!-- sample-efficiency summary -->` markers in README.md, and both "N of M cells (K arms)"
-counts (M and K from the paper protocol, ten seeds). Cells that `--report` leaves out (those
-to be run again) count neither as cells nor in the hours. Between the `<!-- not run -->`
-(and `<!-- racing not run -->`) markers of README.md it lists the cells not run yet, and
-between the `<!-- plus family at 10 episodes -->` markers of results/README.md the plus,
-long and select arms at 10 episodes seed by seed.
+`<!-- sample-efficiency summary -->` markers in README.md and docs/results.md, and the
+"N of M cells (K arms)" counts (M and K from the paper protocol, ten seeds). Cells that
+`--report` leaves out (those to be run again) count neither as cells nor in the hours.
+Between the `<!-- not run -->` (and `<!-- racing not run -->`) markers of docs/results.md it
+lists the cells not run yet, and between the `<!-- plus family at 10 episodes -->` markers of
+results/README.md the plus, long and select arms at 10 episodes seed by seed.
 Between the `<!-- runs -->` markers of results/README.md it writes, for each grid (mountain
 car and racing), how every stored cell was produced: grouped by arm, budget, the code that
 ran it (the last commit that changed the code, marked where the checkout had uncommitted
@@ -25,7 +26,10 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-from testbed.experiment import PROTOCOLS, SOURCE_FOLDERS, seed_ranges, superseded
+from testbed.experiments.protocols import PROTOCOLS
+from testbed.experiments.provenance import SOURCE_FOLDERS
+from testbed.experiments.report import seed_ranges
+from testbed.experiments.store import superseded
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = ROOT / "results" / "sample-efficiency-mountain-car"
@@ -256,15 +260,21 @@ def main() -> None:
                            results_readme)
     results_readme.write_text(text)
 
-    readme = ROOT / "README.md"
+    readme, results_page = ROOT / "README.md", ROOT / "docs" / "results.md"
     text = replace_between(readme.read_text(), MARKER_START, MARKER_END, summary_table(), readme)
+    readme.write_text(_cell_count(text, cells))
+    text = replace_between(results_page.read_text(), MARKER_START, MARKER_END, summary_table(),
+                           results_page)
     for name, (start, end, protocol) in NOT_RUN.items():
-        text = replace_between(text, start, end, not_run(GRIDS[name], protocol), readme)
-    text = re.sub(r"\d+ of \d+ mountain-car cells\s+\(\w+ arms\)",
+        text = replace_between(text, start, end, not_run(GRIDS[name], protocol), results_page)
+    results_page.write_text(_cell_count(text, cells))
+    print(f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS}); README.md, docs/results.md "
+          "and results/README.md updated")
+
+
+def _cell_count(text: str, cells: int) -> str:
+    return re.sub(r"\d+ of \d+ mountain-car cells\s+\(\w+ arms\)",
                   f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS})", text)
-    readme.write_text(text)
-    print(f"{cells} of {GRID_CELLS} mountain-car cells ({ARMS}); README.md and "
-          "results/README.md updated")
 
 
 if __name__ == "__main__":

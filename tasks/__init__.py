@@ -9,7 +9,11 @@ from __future__ import annotations
 
 import gymnasium
 
-import testbed  # noqa: F401  (chooses the GL backend before any task imports mujoco)
+from testbed import gl
+
+# The task modules import mujoco and dm_control, and MuJoCo reads MUJOCO_GL once, when it is
+# first imported: the backend is chosen here, before any of them (registering imports none).
+gl.configure()
 
 #: Every registered id with a one-line description, in the order ``testbed list`` shows.
 DESCRIPTIONS: dict[str, str] = {}
@@ -57,19 +61,3 @@ def expert_action(env: gymnasium.Env):
         raise TypeError(f"{unwrapped!r} has no scripted demonstrator (expert_action)")
     return unwrapped.expert_action()
 
-
-def record_demonstration(env: gymnasium.Env, seed: int):
-    """One episode of the scripted demonstrator from ``env.reset(seed=seed)``.
-
-    Returns (observations (T+1, ...), actions (T, ...), the last ``info``)."""
-    import numpy as np
-
-    observation, info = env.reset(seed=seed)
-    observations, actions = [observation], []
-    while True:
-        action = expert_action(env)
-        observation, _, terminated, truncated, info = env.step(action)
-        observations.append(observation)
-        actions.append(action)
-        if terminated or truncated:
-            return np.stack(observations), np.stack(actions), {**info, "terminated": terminated}

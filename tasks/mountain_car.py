@@ -194,13 +194,50 @@ def build_scene(config: MountainCarConfig) -> mjcf.RootElement:
 
 
 class MountainCarEnv(MujocoEnv):
-    """Drive an underactuated car to the flag at ``x >= 0.45``.
+    """The paper's mountain car (section 3.1) as physics: a two-wheeled car on a hill.
 
-    Actions: ``Discrete(2)`` (0 throttle left, 1 throttle right, as in the paper)
-    or, with ``continuous=True``, ``Box(-1, 1, (1,))``. Observation modes:
-    ``noisy_position`` (the paper's POMDP), ``state`` (position, velocity) and
-    ``pixels`` (a side view). Reward -1 a step; the episode terminates at the
-    goal. ``info`` holds the true position and velocity and ``success``.
+    ## Description
+    A planar car with two wheels and one torque-limited motor rolls on a heightfield of the
+    classic ``0.45 sin(3x) + 0.55`` (2 m a unit), between a buffer stop at ``x = -1.2`` and
+    the flag at ``x = 0.45``. Only its motor, gravity and contacts move it. It is
+    underactuated: from rest in the valley full throttle right stalls at ``x ≈ -0.16``, and
+    one swing (left 20 to 40 steps, then right) reaches the flag within 90 steps from every
+    start in [-0.6, -0.4].
+
+    ## Action Space
+    ``Discrete(2)``: 0 throttle left, 1 throttle right (the paper's two policies). With
+    ``continuous=True``, ``Box(-1, 1, (1,))``: the throttle. An action is held for 20
+    physics steps of 1.5 ms (30 ms).
+
+    ## Observation Space
+    ``obs_mode="noisy_position"`` (the default, the paper's POMDP): ``Box((1,))``, the
+    position plus Gaussian noise of std ``position_noise`` (0.01). ``"state"``:
+    ``Box((2,))``, position and velocity. ``"pixels"``: ``Box(0, 255, (H, W, 3), uint8)``, a
+    side view of ``image_size`` (64).
+
+    ## Rewards
+    -1 a step.
+
+    ## Starting State
+    Position uniform in ``initial_position_range`` ([-0.6, -0.4]), velocity uniform in
+    ``initial_velocity_range`` ((0, 0); [-3, 3] for ``MountainCarRandomVelocity-v1``).
+    ``reset(options={"position": x, "velocity": v})`` sets them instead.
+
+    ## Episode End
+    Terminates at the flag (``x >= 0.45``); truncated after 200 steps (set at registration).
+    ``info``: ``position``, ``velocity`` (the truth) and ``success``.
+
+    ## Arguments
+    ``obs_mode``, ``continuous``, ``position_noise``, ``initial_position_range``,
+    ``initial_velocity_range``, ``render_mode`` (``"rgb_array"``), ``image_size``,
+    ``render_size``, ``render_quality`` (``"fast"`` or ``"high"``) and ``config``, a
+    :class:`MountainCarConfig` (or a dict of its fields) of the car and the hill.
+
+    ## Version History
+    - v1: the calibrated car (long and low, stiff contacts: about 90% of its energy kept per
+      half swing).
+    - v0: a short, high car that tipped on the slopes and lost 30% of its energy per half
+      swing; no longer registered.
     """
 
     observation_modes = ("noisy_position", "state", PIXELS)

@@ -170,12 +170,46 @@ class RacingPhysics(GroundVehiclePhysics):
 
 
 class RacingEnv(MujocoEnv):
-    """Drive laps of a new random track at every reset, seen from a camera that follows the car.
+    """CarRacing in MuJoCo (the paper's section 3.2): laps of a new random track each reset.
 
-    Actions: ``Box(3)`` (steer in [-1, 1], gas in [0, 1], brake in [0, 1]) as CarRacing,
-    or ``action_set="paper"`` (``Discrete(3)``: forward, left, right; see
-    :data:`PAPER_ACTIONS`) or ``"carracing"`` (CarRacing's five). Observations: ``pixels``
-    (top down, the car at the bottom centre pointing up, 96x96 by default) or ``state``.
+    ## Description
+    Each reset draws a closed circuit by CarRacing's recipe (12 checkpoints around a 27 m
+    circle, smoothed, cut into 0.6 m tiles 3 m wide; :mod:`tasks.tracks`). A four-wheeled
+    MuJoCo car on contacts drives it: position-servoed front steering, rear-wheel drive,
+    brakes as wheel damping, extra rolling loss on grass. A top-down camera follows the car.
+
+    ## Action Space
+    ``action_set="continuous"``: ``Box(3)``, steer in [-1, 1], gas in [0, 1], brake in
+    [0, 1], as CarRacing. ``"paper"``: ``Discrete(3)``, forward, left, right
+    (:data:`PAPER_ACTIONS`). ``"carracing"``: ``Discrete(5)``, CarRacing's nothing, left,
+    right, gas, brake.
+
+    ## Observation Space
+    ``obs_mode="pixels"`` (the default): ``Box(0, 255, (96, 96, 3), uint8)``, top down, the
+    car at the bottom centre pointing up, ``view_size`` (14) metres tall. ``"state"``:
+    ``Box((9,))``, the fields of :attr:`STATE_FIELDS`.
+
+    ## Rewards
+    As CarRacing-v3: +1000/N for each newly visited tile of N, -0.1 a step, -100 for leaving
+    the playfield.
+
+    ## Starting State
+    On the first tile, facing along the track, at rest; ``reset(options={"track": track})``
+    drives a given :class:`tasks.tracks.Track` instead of a new one.
+
+    ## Episode End
+    Terminates when the car is back on the first tile with over 95% of the tiles visited
+    (a lap), or off the playfield; truncated after 1,000 steps (set at registration).
+    ``info``: ``on_road``, ``tile``, ``tiles_visited``, ``n_tiles``, ``lap_fraction``, ``x``,
+    ``y``, ``yaw``, ``speed``, ``lateral_offset`` and ``success`` (a lap completed).
+
+    ## Arguments
+    ``obs_mode``, ``action_set``, ``render_mode`` (``"rgb_array"``), ``image_size``,
+    ``render_size``, ``render_quality``, ``view_size``, ``car`` (a :class:`CarConfig` or a
+    dict of its fields) and ``track`` (a :class:`tasks.tracks.TrackConfig` or dict).
+
+    ## Version History
+    - v0: the first and current version.
     """
 
     observation_modes = (PIXELS, "state")

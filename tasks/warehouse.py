@@ -271,14 +271,46 @@ class WarehousePhysics(GroundVehiclePhysics):
 
 
 class WarehouseEnv(MujocoEnv):
-    """Drive a camera robot along the aisles of a random warehouse; no reward by default.
+    """The paper's robot navigation (section 3.3): a camera robot in a random warehouse.
 
-    Actions: ``Box`` of (linear m/s, angular rad/s) held for 0.1 s, or
-    ``action_set="paper"`` (``Discrete(3)``: straight, left, right; :data:`PAPER_ACTIONS`).
-    Observations: ``pixels`` (the robot's forward camera, 64x64 by default), ``rgbd``
-    (a dict of those pixels and ``depth`` in metres) or ``state``. ``reward="centred"``
-    pays for moving while centred in an aisle, for baselines. :meth:`push` shoves the robot
-    mid-episode.
+    ## Description
+    Each reset lays out 3 to 5 aisles of 8 to 12 m, 1.8 to 2.4 m wide, between rows of
+    loaded shelving racks, with cross aisles, four walls of different colours and clutter,
+    all drawn from ``np_random``. A youBot-sized differential-drive robot carries a forward
+    RGB camera at 0.4 m. :meth:`push` shoves it mid-episode (the paper's recovery test).
+
+    ## Action Space
+    ``action_set="continuous"``: ``Box(2)``, linear speed in [-0.8, 0.8] m/s and angular in
+    [-1.5, 1.5] rad/s, held for 0.1 s (10 Hz, as the paper's robot). ``"paper"``:
+    ``Discrete(3)``, straight, left, right (:data:`PAPER_ACTIONS`).
+
+    ## Observation Space
+    ``obs_mode="pixels"`` (the default): ``Box(0, 255, (64, 64, 3), uint8)``, the robot's
+    camera (fovy 60). ``"rgbd"``: a ``Dict`` of those pixels and ``depth`` (H, W) in metres.
+    ``"state"``: ``Box((7,))``, the fields of :attr:`STATE_FIELDS`.
+
+    ## Rewards
+    None by default (0 every step: the agent acts on its preferences). ``reward="centred"``
+    pays forward speed times centredness in an aisle, minus collisions, for baselines.
+
+    ## Starting State
+    In a random aisle, within the middle 60% of its length, facing along it one way or the
+    other (drawn);
+    ``reset(options={"aisle": i})`` starts in aisle ``i`` of a layout that has it.
+
+    ## Episode End
+    Never terminates; truncated after 1,000 steps (set at registration). ``info``: ``x``,
+    ``y``, ``yaw``, ``aisle`` (-1 outside), ``aisle_offset``, ``forward_speed``,
+    ``yaw_rate``, ``collisions``.
+
+    ## Arguments
+    ``obs_mode``, ``action_set``, ``reward``, ``render_mode`` (``"rgb_array"``),
+    ``image_size``, ``render_size``, ``render_quality`` and ``layout``, a
+    :class:`LayoutRanges` (or a dict of its fields) of the hall's random layout.
+
+    ## Version History
+    - v0: the first and current version (since 2026-12-21 the racks and clutter collide
+      with the robot).
     """
 
     observation_modes = (PIXELS, "state", "rgbd")

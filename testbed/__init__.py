@@ -1,11 +1,8 @@
-"""aif-testbed's simulation core: GL backend, scene loading, rendering, Gymnasium base.
+"""aif-testbed: MuJoCo tasks rendered off-screen for learning state-space models from pixels.
 
-Importing this package chooses the off-screen GL backend (see :mod:`testbed.gl`)
-before anything imports mujoco or dm_control.
+Importing this package configures nothing. The off-screen GL backend is chosen by the first
+core module that imports MuJoCo (:mod:`testbed.physics`, :mod:`testbed.rendering`), or by
+``import tasks``, just before that import; see :mod:`testbed.gl`.
 """
-
-from testbed import gl as _gl
-
-_gl.configure()
 
 __version__ = "0.1.0"

@@ -1,4 +1,5 @@
-"""Record rollouts into Minari datasets, in parallel, resumable after a kill at any moment.
+"""The dataset format: its one writer (shards published into a Minari index) and its one
+reader, which checks the format version. :mod:`testbed.generation` records the episodes.
 
 Layout of a dataset folder (it loads with ``minari.MinariDataset(DIR)``)::
 
@@ -18,27 +19,27 @@ an eighth, see :class:`DatasetWriter`). A kill leaves at most unpublished but co
 
 from __future__ import annotations
 
-import concurrent.futures
-import contextlib
 import dataclasses
 import errno
 import json
-import multiprocessing
 import os
 import pathlib
 import shutil
-import signal
 import tempfile
 import time
-from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
 import h5py
+import minari
 import numpy as np
+from minari.dataset.minari_storage import MinariStorage
+from minari.serialization import serialize_space
 
-from testbed import atomic, ray_jobs
-from testbed.faults import FAULT_ENV, fault_point  # noqa: F401  (re-exported for tests)
+import testbed
+from testbed import atomic
+from testbed.faults import fault_point
+from testbed.policies import POLICIES
 
 DATASET_FORMAT_VERSION = 1  # in metadata.json under "testbed"; datasets without it are read as 1
 FAULT_POINTS = ("mid-episode", "episode-write", "index-write", "metadata-write")
@@ -62,12 +63,10 @@ class GenerationRequest:
     jpeg: bool = False
 
     def validate(self) -> None:
-        import tasks  # noqa: F401  (registers the ids, for a caller that has not)
-        from testbed.policies import POLICIES
-
         if self.env_id not in gym.registry:
             known = sorted(k for k in gym.registry if k.startswith("testbed/"))
-            raise DatasetError(f"unknown environment id {self.env_id!r}; known: {', '.join(known)}")
+            raise DatasetError(f"unknown environment id {self.env_id!r}; known: "
+                               f"{', '.join(known) or 'none (import tasks to register them)'}")
         if self.policy not in POLICIES:
             raise DatasetError(
                 f"unknown policy {self.policy!r}; choose one of {', '.join(POLICIES)}"
@@ -96,85 +95,8 @@ class EpisodeSummary:
     success: bool | None
 
 
-# ----- one episode, in a worker ---------------------------------------------------------------
-_worker_env: dict[str, gym.Env] = {}
-
-
-def _make_env(request: GenerationRequest) -> gym.Env:
-    import tasks  # noqa: F401  (registers the ids in a fresh worker)
-
-    key = json.dumps(request.to_json(), sort_keys=True)
-    if key not in _worker_env:
-        for env in _worker_env.values():
-            env.close()
-        _worker_env.clear()
-        kwargs = dict(request.env_kwargs)
-        if request.max_steps is not None:
-            kwargs["max_episode_steps"] = request.max_steps
-        _worker_env[key] = gym.make(request.env_id, **kwargs)
-    return _worker_env[key]
-
-
-def _info_arrays(infos: list[dict]) -> dict[str, np.ndarray]:
-    """Scalar ground truth from ``info`` as one array per key (length T + 1)."""
-    keys = [
-        k for k, v in infos[0].items() if np.ndim(v) <= 1 and np.asarray(v).dtype.kind in "biuf"
-    ]
-    return {
-        k: np.asarray([np.asarray(info[k]) for info in infos])
-        for k in keys
-        if all(k in info for info in infos)
-    }
-
-
-def _stack(values: list):
-    """Per-step values as one array, or for dict observations (warehouse ``rgbd``) one array
-    per key, which is how Minari stores a ``Dict`` space."""
-    if isinstance(values[0], dict):
-        return {key: _stack([value[key] for value in values]) for key in values[0]}
-    return np.stack(values)
-
-
-def rollout_episode(request: GenerationRequest, index: int):
-    """Run episode ``index``; return its Minari ``EpisodeBuffer`` and a summary."""
-    from minari.data_collector.episode_buffer import EpisodeBuffer
-
-    from testbed.policies import make_policy
-
-    env = _make_env(request)
-    seed = request.episode_seed(index)
-    act = make_policy(request.policy, env, seed)
-    noise_rng = np.random.default_rng([seed, 1])
-    env.action_space.seed(seed)
-    observation, info = env.reset(seed=seed)
-    observations, infos = [observation], [info]
-    actions, rewards, terminations, truncations = [], [], [], []
-    while True:
-        action = act(observation)
-        if request.noise and noise_rng.random() < request.noise:
-            action = env.action_space.sample()
-        observation, reward, terminated, truncated, info = env.step(action)
-        observations.append(observation)
-        actions.append(np.asarray(action))
-        rewards.append(float(reward))
-        terminations.append(bool(terminated))
-        truncations.append(bool(truncated))
-        infos.append(info)
-        if len(actions) == 1:
-            fault_point("mid-episode")
-        if terminated or truncated:
-            break
-    buffer = EpisodeBuffer(id=0, seed=seed, observations=_stack(observations),
-                           actions=np.stack(actions), rewards=rewards, terminations=terminations,
-                           truncations=truncations, infos=_info_arrays(infos))
-    summary = EpisodeSummary(index, len(rewards), float(sum(rewards)), infos[-1].get("success"))
-    return buffer, summary
-
-
 def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool) -> None:
     """Write one episode as its own Minari storage in staging, then rename it into place."""
-    from minari.dataset.minari_storage import MinariStorage
-
     _check_free_space(directory, buffer)
     staging = pathlib.Path(tempfile.mkdtemp(prefix=f"{index:06d}-", dir=directory / "staging"))
     try:
@@ -188,7 +110,7 @@ def write_shard(directory: pathlib.Path, index: int, buffer, spaces, jpeg: bool)
             raise DatasetError(f"cannot write episode {index} to {directory}: {error}; "
                                f"{hint}") from None
         fault_point("episode-write")
-        target = _shard_dir(directory, index)
+        target = shard_dir(directory, index)
         if not target.exists():  # else a previous run finished it after all: keep that one
             os.replace(staging / "shard", target)
     finally:
@@ -213,20 +135,11 @@ def _check_free_space(directory: pathlib.Path, buffer) -> None:
                            "some space and rerun with --resume (finished episodes are kept)")
 
 
-def record_episode(request: GenerationRequest, index: int,
-                   directory: pathlib.Path) -> EpisodeSummary:
-    """Run episode ``index`` and publish it as ``directory/episodes/<index>`` atomically."""
-    buffer, summary = rollout_episode(request, index)
-    env = _make_env(request)
-    write_shard(directory, index, buffer, (env.observation_space, env.action_space), request.jpeg)
-    return summary
-
-
-def _shard_dir(directory: pathlib.Path, index: int) -> pathlib.Path:
+def shard_dir(directory: pathlib.Path, index: int) -> pathlib.Path:
     return directory / "episodes" / f"{index:06d}"
 
 
-# ----- the driver -------------------------------------------------------------------------------
+# ----- the writer -------------------------------------------------------------------------------
 def _shard_steps(shard: pathlib.Path) -> int:
     return int(json.loads((shard / "metadata.json").read_text())["total_steps"])
 
@@ -259,9 +172,9 @@ class DatasetWriter:
         start = self.published
         while (
             self.published < self.request.episodes
-            and _shard_dir(self.directory, self.published).is_dir()
+            and shard_dir(self.directory, self.published).is_dir()
         ):
-            shard = _shard_dir(self.directory, self.published)
+            shard = shard_dir(self.directory, self.published)
             try:
                 self.steps += _shard_steps(shard)
             except (OSError, ValueError, KeyError):  # cut short by a crash before its sync:
@@ -293,7 +206,7 @@ class DatasetWriter:
         with atomic.replacing(self.directory / "main_data.hdf5", suffix=".hdf5") as temporary:
             with h5py.File(temporary, "w", track_order=True) as index:
                 for episode in range(self.published):
-                    relative = _shard_dir(self.directory, episode).relative_to(self.directory)
+                    relative = shard_dir(self.directory, episode).relative_to(self.directory)
                     index[f"episode_{episode}"] = h5py.ExternalLink(
                         f"{relative.as_posix()}/main_data.hdf5", "/episode_0"
                     )
@@ -306,20 +219,9 @@ class DatasetWriter:
         atomic.write_text(self.directory / "metadata.json", text)
 
 
-def _base_metadata(request: GenerationRequest) -> dict:
-    """Minari's own metadata keys for the dataset, plus the testbed's."""
-    import minari
-    from minari.serialization import serialize_space
-
-    import testbed
-
-    try:
-        env = _make_env(request)
-    except (TypeError, ValueError, gym.error.Error) as error:
-        raise DatasetError(
-            f"cannot make {request.env_id} with {request.env_kwargs or 'no keyword arguments'}: "
-            f"{error}"
-        ) from error
+def base_metadata(request: GenerationRequest, env: gym.Env) -> dict:
+    """Minari's own metadata keys for the dataset of ``request`` (made in ``env``), plus the
+    testbed's."""
     spec = env.spec
     metadata = {
         "dataset_id": f"testbed/{request.env_id.split('/')[-1].rsplit('-v', 1)[0]}-"
@@ -334,7 +236,7 @@ def _base_metadata(request: GenerationRequest) -> dict:
             "format_version": DATASET_FORMAT_VERSION,
             "request": request.to_json(),
             "package_version": testbed.__version__,
-            "renderer": _renderer_string(env.observation_space),
+            "renderer": _renderer_string(env),
             "jpeg_quality": 75 if request.jpeg else None,
             "env_kwargs": {k: v for k, v in (spec.kwargs if spec else {}).items()},
         },
@@ -347,224 +249,26 @@ def _base_metadata(request: GenerationRequest) -> dict:
     return metadata
 
 
-def _renderer_string(space: gym.Space) -> str:
-    """The GL renderer that drew the observations (a tiny context in the driver to ask), if
-    they hold a picture: pixels or rgbd, asked for or the env's default."""
+def _renderer_string(env: gym.Env) -> str:
+    """The GL renderer that drew the observations (the env asks a tiny context), if they
+    hold a picture: pixels or rgbd, asked for or the env's default."""
+    space = env.observation_space
     parts = space.spaces.values() if isinstance(space, gym.spaces.Dict) else [space]
     if not any(isinstance(part, gym.spaces.Box) and part.dtype == np.uint8
                and len(part.shape) == 3 for part in parts):
         return "none (no pixel observations)"
-    from testbed import rendering
-
-    return str(rendering.probe_gl_info())
-
-
-def prepare(
-    directory: pathlib.Path, request: GenerationRequest, *, resume: bool, overwrite: bool
-) -> None:
-    """Check the folder before any work; refuse to touch data the user did not hand over."""
-    if resume and overwrite:
-        raise DatasetError("--resume and --overwrite exclude each other")
-    record = directory / "generation.json"
-    if directory.exists() and not directory.is_dir():
-        raise DatasetError(f"{directory} is a file; --out names the dataset's folder")
-    if directory.exists() and any(directory.iterdir()):
-        if resume:
-            if not record.is_file():
-                raise DatasetError(
-                    f"{directory} is not a testbed dataset (no generation.json); cannot resume it"
-                )
-            previous = json.loads(record.read_text())
-            if previous != request.to_json():
-                changed = sorted(
-                    k
-                    for k in set(previous) | set(request.to_json())
-                    if previous.get(k) != request.to_json().get(k)
-                )
-                raise DatasetError(
-                    f"--resume must repeat the original request; {', '.join(changed)} "
-                    f"differ from {record}"
-                )
-            for name in ("main_data.hdf5", "metadata.json"):  # left by a kill mid-write
-                atomic.remove_leftovers(directory / name)
-        elif overwrite:
-            if not (record.is_file() or (directory / "metadata.json").is_file()):
-                raise DatasetError(f"refusing to overwrite {directory}: it is not a dataset folder")
-            for entry in directory.iterdir():  # the folder stays: generate holds its lock
-                if entry.is_dir() and not entry.is_symlink():
-                    shutil.rmtree(entry)
-                else:
-                    entry.unlink()
-        else:
-            raise DatasetError(
-                f"{directory} already exists; pass --resume to continue it or "
-                "--overwrite to replace it"
-            )
-    try:  # the request first: a folder holding anything can be resumed or overwritten
-        directory.mkdir(parents=True, exist_ok=True)
-        if not record.is_file():
-            atomic.write_text(record, json.dumps(request.to_json(), indent=1))
-        (directory / "episodes").mkdir(exist_ok=True)
-        shutil.rmtree(directory / "staging", ignore_errors=True)
-        (directory / "staging").mkdir()
-    except OSError as error:
-        raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
-
-
-def _worker_init() -> None:
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-
-
-def _run_job(args) -> EpisodeSummary:
-    request, index, directory = args
-    return record_episode(request, index, directory)
-
-
-def _record_episodes(request: GenerationRequest, todo: list[int], directory: pathlib.Path,
-                     workers: int, ray_address: str | None,
-                     finished: Callable[[EpisodeSummary], None]) -> None:
-    """Record the episodes ``todo`` as shards under ``directory`` in this process, on a local
-    pool or on Ray, calling ``finished`` as each is written."""
-    if ray_address is not None:
-        env = _make_env(request)
-        spaces = (env.observation_space, env.action_space)
-        jobs = [(request, index) for index in todo]
-        try:
-            with contextlib.closing(
-                    ray_jobs.as_completed(ray_address, rollout_episode, jobs)) as returned:
-                for buffer, summary in returned:
-                    write_shard(directory, summary.index, buffer, spaces, request.jpeg)
-                    finished(summary)
-        except ray_jobs.RayUnavailable as error:
-            raise DatasetError(str(error)) from error
-    elif workers == 1:
-        for index in todo:
-            finished(record_episode(request, index, directory))
-    else:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(workers, mp_context=context,
-                                                    initializer=_worker_init) as pool:
-            jobs = [pool.submit(_run_job, (request, i, directory)) for i in todo]
-            try:
-                for job in concurrent.futures.as_completed(jobs):
-                    finished(job.result())
-            except BaseException:  # Ctrl-C or a failed episode: no new episodes start
-                pool.shutdown(wait=False, cancel_futures=True)
-                raise
-
-
-def generate(
-    directory,
-    request: GenerationRequest,
-    *,
-    workers: int = 1,
-    resume: bool = False,
-    overwrite: bool = False,
-    ray_address: str | None = None,
-    progress: Callable[[EpisodeSummary, int], None] | None = None,
-) -> dict:
-    """Generate (or finish) the dataset; return a summary. ``progress(summary, published)``."""
-    directory = pathlib.Path(directory).resolve()  # Minari doubles relative storage paths
-    request.validate()
-    if not isinstance(workers, int) or workers < 1:
-        raise DatasetError(f"--workers must be a positive integer, got {workers!r}")
-    metadata = _base_metadata(request)  # makes the env: bad kwargs fail before prepare()
-    created = not directory.exists()
-    if created:  # empty, so prepare() takes it as new; made here so that it can be locked
-        try:
-            directory.mkdir(parents=True)
-        except OSError as error:
-            raise DatasetError(f"cannot write to {directory}: {error.strerror}") from error
-    if not directory.is_dir():
-        raise DatasetError(f"{directory} is a file; --out names the dataset's folder")
-    try:
-        with _writing(directory):  # before prepare() resumes, clears or starts anything
-            prepare(directory, request, resume=resume, overwrite=overwrite)
-            return _generate_into(directory, request, metadata, workers, ray_address, progress)
-    except BaseException:
-        if created:  # refused before any work: no empty folder left behind
-            with contextlib.suppress(OSError):
-                directory.rmdir()
-        raise
-
-
-@contextlib.contextmanager
-def _writing(directory: pathlib.Path):
-    """Hold the dataset folder for one ``generate`` at a time (an advisory lock, dropped
-    when the process ends, however it ends)."""
-    import fcntl
-
-    descriptor = os.open(directory, os.O_RDONLY)
-    try:
-        try:
-            fcntl.flock(descriptor, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            raise DatasetError(f"another testbed generate is writing {directory}; let it finish "
-                               "(or stop it), then --resume") from None
-        except OSError as error:  # a filesystem without locks (some NFS): run unguarded
-            if error.errno not in (errno.ENOLCK, errno.EOPNOTSUPP, errno.EINVAL):
-                raise
-        yield
-    finally:
-        os.close(descriptor)
-
-
-def _generate_into(directory: pathlib.Path, request: GenerationRequest, metadata: dict,
-                   workers: int, ray_address: str | None, progress) -> dict:
-    writer = DatasetWriter(directory, request, metadata)
-    writer.publish_ready()  # what a previous run finished is visible at once
-    todo = [i for i in range(request.episodes) if not _shard_dir(directory, i).is_dir()]
-    start = time.perf_counter()
-    frames = 0
-
-    def finished(summary: EpisodeSummary) -> None:
-        nonlocal frames
-        frames += summary.steps + 1
-        writer.publish_ready()
-        if progress:
-            progress(summary, writer.published)
-
-    try:
-        _record_episodes(request, todo, directory, workers, ray_address, finished)
-    finally:  # an error or Ctrl-C mid-run still leaves what finished in the index, including
-        with contextlib.suppress(Exception):  # the episodes a pool finished while stopping
-            writer.publish_ready()
-            writer.flush()
-    if writer.published != request.episodes:
-        raise DatasetError(f"only {writer.published} of {request.episodes} episodes were published")
-    shutil.rmtree(directory / "staging", ignore_errors=True)
-    elapsed = time.perf_counter() - start
-    return {
-        "episodes": writer.published,
-        "steps": writer.steps,
-        "new_frames": frames,
-        "seconds": elapsed,
-        "frames_per_second": frames / elapsed if elapsed else 0.0,
-    }
+    describe = getattr(env.unwrapped, "gl_renderer", None)
+    return describe() if describe is not None else "unknown (the env does not say)"
 
 
 # ----- reading ----------------------------------------------------------------------------------
 def open_dataset(directory):
     """The dataset as ``minari.MinariDataset``, or a clear error if the folder is not one."""
-    import minari
-
     directory = pathlib.Path(directory)
-    if not (directory / "metadata.json").is_file():
-        raise DatasetError(f"{directory} is not a dataset: no metadata.json")
-    try:
-        metadata = json.loads((directory / "metadata.json").read_text())
-    except (OSError, json.JSONDecodeError) as error:
-        raise DatasetError(
-            f"{directory}/metadata.json is unreadable or corrupted: {error}"
-        ) from error
+    metadata = read_metadata(directory)
     for key in ("dataset_id", "minari_version", "total_episodes", "observation_space"):
         if key not in metadata:
             raise DatasetError(f"{directory}/metadata.json lacks {key!r}: not a Minari dataset")
-    found = metadata.get("testbed", {}).get("format_version", DATASET_FORMAT_VERSION)
-    if found != DATASET_FORMAT_VERSION:
-        raise DatasetError(f"{directory} is a testbed dataset of format {found!r}; this version "
-                           f"reads format {DATASET_FORMAT_VERSION}: regenerate it with "
-                           "testbed generate")
     try:
         dataset = minari.MinariDataset(directory)
         if dataset.total_episodes:
@@ -596,7 +300,7 @@ def _link_target_exists(directory: pathlib.Path, index, episode: int) -> bool:
 def summarize(directory) -> dict:
     """Episodes, steps, bytes, policy, returns and success rate."""
     dataset = open_dataset(directory)
-    metadata = json.loads((pathlib.Path(directory) / "metadata.json").read_text())
+    metadata = read_metadata(directory)
     returns, successes = [], []
     for episode in dataset.iterate_episodes():
         returns.append(float(np.sum(episode.rewards)))
@@ -615,3 +319,30 @@ def summarize(directory) -> dict:
         "success_rate": float(np.mean(successes)) if successes else None,
         "renderer": metadata.get("testbed", {}).get("renderer"),
     }
+
+
+def read_metadata(directory) -> dict:
+    """``DIR/metadata.json`` of a dataset, checked to be of the format this version reads, or
+    a :class:`DatasetError` that says what is wrong and what to do."""
+    path = pathlib.Path(directory) / "metadata.json"
+    if not path.is_file():
+        raise DatasetError(f"{directory} is not a dataset: no metadata.json "
+                           "(make one with testbed generate)")
+    try:
+        metadata = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise DatasetError(f"{path} is unreadable or corrupted: {error}") from error
+    if not isinstance(metadata, dict):
+        raise DatasetError(f"{path} is corrupted: it holds no JSON object")
+    found = metadata.get("testbed", {}).get("format_version", DATASET_FORMAT_VERSION)
+    if found != DATASET_FORMAT_VERSION:
+        raise DatasetError(f"{directory} is a testbed dataset of format {found!r}; this version "
+                           f"reads format {DATASET_FORMAT_VERSION}: regenerate it with "
+                           "testbed generate")
+    return metadata
+
+
+def recorded_request(directory) -> dict:
+    """The generation request a testbed dataset was recorded with ({} for another Minari
+    dataset): its ``env_id``, ``policy``, ``seed``, ``env_kwargs`` and the rest."""
+    return dict(read_metadata(directory).get("testbed", {}).get("request", {}))

@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 
 from testbed.physics import Physics
-from testbed.rendering import QUALITIES, CameraRenderer
+from testbed.rendering import QUALITIES, CameraRenderer, probe_gl_info
 
 PIXELS = "pixels"
 
@@ -189,6 +189,11 @@ class MujocoEnv(gym.Env):
                                                   self.render_quality, self.render_camera)
         self._task_before_render()
         return self._video_renderer.render(self.physics.data)
+
+    def gl_renderer(self) -> str:
+        """The GL vendor, renderer and version that draw this env's pictures (a dataset
+        records it beside the pixels)."""
+        return str(probe_gl_info())
 
     def close(self):
         """Close every renderer, even if one refuses (see :meth:`CameraRenderer.close`); the

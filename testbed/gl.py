@@ -165,8 +165,9 @@ def configure() -> BackendChoice:
             break
         imported = [module for module in ("mujoco", "dm_control") if module in sys.modules]
         if imported:
-            failures["order"] = (f"{' and '.join(imported)} was imported before testbed, "
-                                 "so MUJOCO_GL could not be chosen in time")
+            failures["order"] = (f"{' and '.join(imported)} was imported before the testbed "
+                                 "chose MUJOCO_GL, so the choice could not take effect (import "
+                                 "tasks or testbed.physics first)")
         os.environ["MUJOCO_GL"] = _choice.backend
         if _choice.usable:
             os.environ.setdefault("PYOPENGL_PLATFORM", _choice.backend)

@@ -4,9 +4,14 @@ from __future__ import annotations
 
 import math
 
-import mujoco
-import numpy as np
-from dm_control import mjcf
+from testbed import gl
+
+# MuJoCo reads MUJOCO_GL once, when it is first imported: the backend is chosen first.
+gl.configure()
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+from dm_control import mjcf  # noqa: E402
 
 
 class SceneError(ValueError):

@@ -17,6 +17,15 @@ SWITCH_PROBABILITY = 0.1  # the paper's random agent (section 3.1)
 Policy = Callable[[object], object]
 
 
+def expert_policy(env: gym.Env) -> Policy:
+    """The task's scripted demonstrator (it reads the simulator's state, not the observation)."""
+    unwrapped = env.unwrapped
+    if not hasattr(unwrapped, "expert_action"):
+        raise ValueError(f"{env.spec.id if env.spec else unwrapped} has no scripted "
+                         "demonstrator (expert_action)")
+    return lambda observation: unwrapped.expert_action()
+
+
 def make_policy(name: str, env: gym.Env, seed: int | None = None, *,
                 switch_probability: float = SWITCH_PROBABILITY) -> Policy:
     """A policy for ``env``; ``switching`` keeps its action and redraws it with probability p."""
@@ -28,11 +37,7 @@ def make_policy(name: str, env: gym.Env, seed: int | None = None, *,
     if name == "random":
         return lambda observation: space.sample()
     if name == "expert":
-        unwrapped = env.unwrapped
-        if not hasattr(unwrapped, "expert_action"):
-            raise ValueError(f"{env.spec.id if env.spec else unwrapped} has no scripted "
-                             "demonstrator (expert_action)")
-        return lambda observation: unwrapped.expert_action()
+        return expert_policy(env)
     if not 0.0 <= switch_probability <= 1.0:
         raise ValueError(f"switch_probability must be in [0, 1], got {switch_probability}")
     current = [space.sample()]

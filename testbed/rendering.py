@@ -10,10 +10,13 @@ from __future__ import annotations
 import dataclasses
 import threading
 
-import mujoco
-import numpy as np
-
 from testbed import gl
+
+# MuJoCo reads MUJOCO_GL once, when it is first imported: the backend is chosen first.
+gl.configure()
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
 
 QUALITIES = gl.QUALITIES
 

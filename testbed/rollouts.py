@@ -1,29 +1,14 @@
-"""Run one policy in one environment and keep the frames a person would watch, or a
-fingerprint of every action it took."""
+"""Film one policy in one environment: the frames a person would watch."""
 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 
 import gymnasium as gym
 import numpy as np
 
+from testbed.episodes import run_episode
 from testbed.policies import make_policy
-
-
-class ActionFingerprint:
-    """SHA-256 over every action taken, in order, as float64: two runs that match acted the
-    same (an evaluation's ``actions_sha256``; a replay checks itself against it)."""
-
-    def __init__(self):
-        self._sha256 = hashlib.sha256()
-
-    def add(self, action) -> None:
-        self._sha256.update(np.asarray(action, dtype=np.float64).tobytes())
-
-    def hexdigest(self) -> str:
-        return self._sha256.hexdigest()
 
 
 @dataclasses.dataclass
@@ -46,16 +31,11 @@ def record_episode(env_id: str, policy: str, steps: int, *, seed: int = 0,
                    render_quality=render_quality, max_episode_steps=steps, **env_kwargs)
     try:
         act = make_policy(policy, env, seed)
-        observation, info = env.reset(seed=seed)
-        frames = [env.render()]
-        total, terminated = 0.0, False
-        for _ in range(steps):
-            observation, reward, terminated, truncated, info = env.step(act(observation))
-            total += reward
-            frames.append(env.render())
-            if stop_at_end and (terminated or truncated):
-                break
-        return Episode(frames, len(frames) - 1, total, terminated, info,
-                       env.metadata["render_fps"])
+        frames = []
+        outcome = run_episode(env, act, seed=seed, max_steps=steps, stop_at_end=stop_at_end,
+                              on_reset=lambda observation, info: frames.append(env.render()),
+                              on_step=lambda step: frames.append(env.render()))
+        return Episode(frames, len(frames) - 1, outcome.total_reward, outcome.terminated,
+                       outcome.final_info, env.metadata["render_fps"])
     finally:
         env.close()

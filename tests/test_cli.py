@@ -193,21 +193,21 @@ def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up(monkeypatc
 
     import torch
 
-    from testbed import bench
+    from testbed.bench import learning
     from training import trainer
 
     windows, saves = [], []
-    keep_rate, save = bench._keep_rate, torch.save
+    keep_rate, save = learning._keep_rate, torch.save
 
     def kept(rates, step, metrics, model):
         windows.append((step, metrics["sequences_per_second"]))
         keep_rate(rates, step, metrics, model)
 
-    monkeypatch.setattr(bench, "_keep_rate", kept)
+    monkeypatch.setattr(learning, "_keep_rate", kept)
     monkeypatch.setattr(trainer.torch, "save", lambda *a, **k: (saves.append(len(windows)),
                                                                  save(*a, **k)))
     # 20 steps: the debug preset on pixels would save at step 10, inside the third window
-    rows = bench.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=5)
+    rows = learning.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=5)
     assert [row["name"].split(", preset")[0] for row in rows] == [
         "testbed/MountainCar-v1 train state", "testbed/MountainCar-v1 train pixels"]
     assert [step for step, _ in windows] == [5, 10, 15, 20] * 2  # a warm-up and three repeats
@@ -218,14 +218,14 @@ def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up(monkeypatc
 
 
 def test_an_unmeasured_bench_row_is_strict_json_and_shown_as_such():
-    from testbed import bench
+    from testbed.bench import rows
 
-    row = bench._missing_row("gymnasium/CarRacing-v3 (not installed)", "steps/s",
-                             "box2d is not installed", cpu="cpu 0")
-    measured = bench._row("x", "steps/s", [1.0, 2.0], renderer="none", cpu="cpu 0")
+    row = rows.missing_row("gymnasium/CarRacing-v3 (not installed)", "steps/s",
+                           "box2d is not installed", cpu="cpu 0")
+    measured = rows.row("x", "steps/s", [1.0, 2.0], renderer="none", cpu="cpu 0")
     assert set(row) == set(measured)
-    assert json.loads(bench.format_json([row]))["median"] is None
-    assert "n/a" in bench.format_table([row, measured]).splitlines()[2]
+    assert json.loads(rows.format_json([row]))["median"] is None
+    assert "n/a" in rows.format_table([row, measured]).splitlines()[2]
 
 
 def test_bench_gives_the_process_its_cores_back():
@@ -449,8 +449,9 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert main(["demo", "--out", str(out)]) == 2  # an existing demo is not overwritten
     assert "--overwrite" in capsys.readouterr().err
     from testbed import cli
+    from testbed.cli import demo
 
-    assert sorted(p.name for p in out.iterdir()) == sorted(cli.DEMO_OUTPUTS)
+    assert sorted(p.name for p in out.iterdir()) == sorted(demo.DEMO_OUTPUTS)
     mine = tmp_path / "mine"  # --overwrite replaces a demo, not a folder of other things
     (mine / "model").mkdir(parents=True)
     (mine / "notes.txt").write_text("mine")
@@ -460,17 +461,17 @@ def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
     assert "is a file" in capsys.readouterr().err
     (out / "agent.partial.rrd").write_bytes(b"a stopped demo's recording")
     (out / ".agent.mp4.x1.mp4").write_bytes(b"a killed video write")
-    args = cli.build_parser().parse_args(["demo", "--out", str(out), "--overwrite"])
+    args = cli.parse(["demo", "--out", str(out), "--overwrite"])
 
     class Started(Exception):
         pass
 
-    def first_step():
+    def first_step(argv):
         raise Started
 
-    monkeypatch.setattr(cli, "build_parser", first_step)  # stop where the demo's steps begin
+    monkeypatch.setattr(cli, "parse", first_step)  # stop where the demo's steps begin
     with pytest.raises(Started):  # what a stopped demo left does not block --overwrite
-        cli.cmd_demo(args)
+        demo.run(args)
 
 
 def test_run_writes_real_reconstructed_imagined_strips_for_a_pixel_model(tmp_path, capsys):
@@ -545,15 +546,15 @@ def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_p
     assert main(["train", "testbed/WarehouseDiscrete-v0", "--data", str(data), "--out", str(run),
                  "--preset", "debug"]) == 0
     script = runpy.run_path("scripts/evaluate_warehouse.py")
-    episodes, run_episode = [], script["run_episode"]
+    episodes, push_episode = [], script["push_episode"]
 
     def recorded(env, act, seed, **kwargs):  # the layout each agent drove
-        row = run_episode(env, act, seed, **kwargs)
+        row = push_episode(env, act, seed, **kwargs)
         layout = env.unwrapped.layout
         episodes.append((seed, layout.aisles, layout.aisle_y.tolist()))
         return row
 
-    script["main"].__globals__["run_episode"] = recorded  # run_path returns a copy of them
+    script["main"].__globals__["push_episode"] = recorded  # run_path returns a copy of them
     assert script["main"]([str(run), "--horizons", "2,3", "--episodes", "2", "--steps", "8",
                            "--push-at", "4"]) == 0
     rows = json.loads((run / "warehouse-eval.json").read_text(),
@@ -593,15 +594,15 @@ def test_the_warehouse_protocol_counts_every_step_in_contact_not_only_the_last()
         def __init__(self):
             self.contacts = iter([0, 2, 0, 1])
 
-        def reset(self, seed):
+        def reset(self, seed, options=None):
             return None, {}
 
         def step(self, action):
             info = {"aisle": 0, "aisle_offset": 0.1, "collisions": next(self.contacts)}
             return None, 0.0, False, False, info
 
-    run_episode = runpy.run_path("scripts/evaluate_warehouse.py")["run_episode"]
-    row = run_episode(Scripted(), lambda _: 0, seed=0, steps=4, push_at=1, push_yaw=0.7)
+    push_episode = runpy.run_path("scripts/evaluate_warehouse.py")["push_episode"]
+    row = push_episode(Scripted(), lambda _: 0, seed=0, steps=4, push_at=1, push_yaw=0.7)
     assert row["steps_in_contact"] == 0.5 and row["contacts_at_last_step"] == 1
 
 
@@ -742,7 +743,6 @@ def test_every_example_in_the_help_is_a_command_that_parses():
     assert all(line.startswith("  testbed ") or line.startswith("      ") for line in lines)
     assert not any("  " in line.strip() for line in lines)  # a continuation joined the lines
     commands = " ".join(line.strip() for line in lines).replace(" \\ ", " ").split("testbed ")
-    parser = cli.build_parser()
     for command in filter(None, (c.strip() for c in commands)):
         assert "\\" not in command
-        parser.parse_args(shlex.split(command))  # exits on a flag that does not exist
+        cli.parse(shlex.split(command))  # exits on a flag that does not exist

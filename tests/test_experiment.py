@@ -99,7 +99,9 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         tmp_path, capsys, monkeypatch):
     import shutil
 
-    from testbed.experiment import PROTOCOLS, Cell, compute_cell, kept_source_model
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.reuse import kept_source_model
+    from testbed.experiments.runner import compute_cell
     from training import trainer
 
     out = tmp_path / "se"
@@ -250,7 +252,7 @@ def test_a_plus_cell_plans_with_the_model_the_long_arm_trained_as_it_would_have(
 
 def _keep_model(folder: pathlib.Path, weight: float = 1.0) -> str:
     """A stand-in kept model (its weights and preference) in ``folder``; its fingerprint."""
-    from testbed.experiment import model_fingerprint
+    from testbed.experiments.kept_models import model_fingerprint
     from training.trainer import FORMAT_VERSION
 
     folder.mkdir(parents=True, exist_ok=True)
@@ -262,7 +264,8 @@ def _keep_model(folder: pathlib.Path, weight: float = 1.0) -> str:
 
 def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_is_copied(
         tmp_path):
-    from testbed.experiment import PROTOCOLS, Cell, _known_evaluations
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.reuse import _known_evaluations
 
     protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
     (out / "cells").mkdir()
@@ -310,7 +313,8 @@ def test_only_a_stored_protocol_2_evaluation_acted_with_the_same_model_and_tree_
 
 def test_only_selection_scores_acted_on_the_same_starts_with_the_same_model_are_copied(
         tmp_path):
-    from testbed.experiment import PROTOCOLS, Cell, _known_selections
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.reuse import _known_selections
 
     protocol, out = PROTOCOLS["mountain-car", "paper"], tmp_path
     (out / "cells").mkdir()
@@ -355,7 +359,8 @@ def test_only_selection_scores_acted_on_the_same_starts_with_the_same_model_are_
 def test_arms_sharing_models_must_train_alike():
     import dataclasses
 
-    from testbed.experiment import PROTOCOLS, Cell, _source_folder
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.reuse import source_folder
 
     protocol = PROTOCOLS["mountain-car", "paper"]
     arms = dict(protocol.active_inference)
@@ -363,14 +368,16 @@ def test_arms_sharing_models_must_train_alike():
         arms["active-inference-plus-long"], train_steps=500)
     unlike = dataclasses.replace(protocol, active_inference=arms)
     with pytest.raises(ValueError, match="share models .* but train differently"):
-        _source_folder(pathlib.Path("/nonexistent"),
+        source_folder(pathlib.Path("/nonexistent"),
                        Cell("mountain-car", "active-inference-plus", 100, 0), unlike)
 
 
 def test_a_cell_that_chose_rho_acts_and_replays_with_it(tmp_path, capsys, monkeypatch):
     import dataclasses
 
-    from testbed.experiment import PROTOCOLS, Cell, compute_cell, store_cell
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.runner import compute_cell
+    from testbed.experiments.store import store_cell
     from training.agent import ActiveInferenceAgent
 
     smoke = PROTOCOLS["mountain-car", "smoke"]
@@ -396,11 +403,11 @@ def test_a_cell_that_chose_rho_acts_and_replays_with_it(tmp_path, capsys, monkey
 
 
 def test_an_evaluation_fingerprints_every_action_it_took():
-    from testbed.experiment import _evaluate
+    from testbed.experiments.evaluation import evaluate
 
     def evaluated(act):
         with contextlib.closing(gym.make("MountainCar-v0", max_episode_steps=30)) as env:
-            return _evaluate(env, act, episodes=2)
+            return evaluate(env, act, episodes=2)
 
     steps = iter(range(10**6))
     push_right, again = evaluated(lambda _: 2), evaluated(lambda _: 2)
@@ -411,17 +418,18 @@ def test_an_evaluation_fingerprints_every_action_it_took():
 
 
 def test_an_evaluation_resets_the_agent_before_every_episode():
-    from testbed.experiment import _evaluate
+    from testbed.experiments.evaluation import evaluate
 
     calls = []
     with contextlib.closing(gym.make("MountainCar-v0", max_episode_steps=5)) as env:
-        _evaluate(env, lambda _: calls.append("act") or 1, episodes=3,
+        evaluate(env, lambda _: calls.append("act") or 1, episodes=3,
                   reset=lambda: calls.append("reset"))
     assert calls == (["reset"] + ["act"] * 5) * 3
 
 
 def test_an_active_inference_cell_starts_every_episode_from_a_fresh_belief(monkeypatch):
-    from testbed.experiment import PROTOCOLS, Cell, compute_cell
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.runner import compute_cell
     from training.agent import ActiveInferenceAgent
 
     protocol = PROTOCOLS["mountain-car", "smoke"]
@@ -477,7 +485,7 @@ def test_cells_evaluated_before_resets_are_left_out_then_evaluated_again_with_th
 
 
 def test_a_training_summary_keeps_the_curve_the_lowest_loss_and_the_gradient_norms(tmp_path):
-    from testbed.experiment import training_summary
+    from testbed.experiments.active_inference import training_summary
 
     log = tmp_path / "metrics.jsonl"
     losses = [100.0 - step / 10 for step in range(50, 2001, 50)]  # 40 logged steps
@@ -530,7 +538,7 @@ def test_the_cnn_dqn_explores_linearly_over_its_episodes_not_sb3s_timesteps():
     from stable_baselines3 import DQN
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-    from testbed.experiment import _EpsilonOverEpisodes
+    from testbed.experiments.dqn import _EpsilonOverEpisodes
 
     class Rates(BaseCallback):  # the rate each step's action is chosen with
         def _on_training_start(self):
@@ -569,7 +577,8 @@ def test_an_experiment_folder_of_another_task_is_refused(tmp_path, capsys):
 
 
 def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
-    from testbed.experiment import PROTOCOLS, TASKS, settings_record
+    from testbed.experiments.protocols import PROTOCOLS, TASKS
+    from testbed.experiments.store import settings_record
 
     out = tmp_path / "se"
     (out / "cells").mkdir(parents=True)
@@ -607,7 +616,8 @@ def test_cells_made_under_other_settings_are_refused(tmp_path, capsys):
 def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypatch):
     import tempfile
 
-    from testbed.experiment import PROTOCOLS, Cell, run_dqn
+    from testbed.experiments.dqn import run_dqn
+    from testbed.experiments.protocols import PROTOCOLS, Cell
 
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     result = run_dqn(Cell("mountain-car", "dqn-state", 1, 0), PROTOCOLS[("mountain-car", "smoke")])
@@ -616,7 +626,8 @@ def test_a_dqn_cell_leaves_no_logger_folders_in_the_temp_dir(tmp_path, monkeypat
 
 
 def test_dqn_training_reports_each_tenth_of_its_episodes_and_keeps_them_as_a_curve():
-    from testbed.experiment import PROTOCOLS, Cell, run_dqn
+    from testbed.experiments.dqn import run_dqn
+    from testbed.experiments.protocols import PROTOCOLS, Cell
 
     heard = []
     result = run_dqn(Cell("mountain-car", "dqn-state", 20, 0), PROTOCOLS[("mountain-car", "smoke")],
@@ -632,7 +643,10 @@ def test_dqn_training_reports_each_tenth_of_its_episodes_and_keeps_them_as_a_cur
 
 def test_the_plus_arm_trains_with_its_departures_and_plans_in_the_whitened_latent(monkeypatch,
                                                                                   tmp_path):
-    from testbed import experiment
+    from testbed.experiments import (
+        active_inference,
+        protocols,
+    )
     from training import agent as agents
     from training import trainer
 
@@ -651,10 +665,10 @@ def test_the_plus_arm_trains_with_its_departures_and_plans_in_the_whitened_laten
 
     monkeypatch.setattr(trainer, "train", spy_train)
     monkeypatch.setattr(agents, "ActiveInferenceAgent", spy_agent)
-    protocol = experiment.PROTOCOLS[("mountain-car", "smoke")]
+    protocol = protocols.PROTOCOLS[("mountain-car", "smoke")]
     arm = protocol.active_inference["active-inference-plus"]
-    cell = experiment.Cell("mountain-car", "active-inference-plus", 1, 0)
-    result = experiment.run_active_inference(cell, protocol, tmp_path)
+    cell = protocols.Cell("mountain-car", "active-inference-plus", 1, 0)
+    result = active_inference.run_active_inference(cell, protocol, tmp_path)
     trained = seen["train"]
     assert (trained.absorbing, trained.overshooting) == (arm.absorbing, arm.overshooting)
     assert arm.absorbing > 0 and arm.overshooting > 0
@@ -713,25 +727,28 @@ def test_pool_workers_print_each_cells_phases_unless_quiet(tmp_path, capfd):
 
 def test_cells_that_use_cuda_run_in_spawned_workers_and_forked_ones_otherwise(tmp_path,
                                                                             monkeypatch, capsys):
-    from testbed import experiment
+    from testbed.experiments import (
+        runner,
+    )
 
     def inherited(*args, **kwargs):  # what a forked worker runs; a spawned one imports afresh
         raise RuntimeError("forked")
 
-    monkeypatch.setattr(experiment, "run_dqn", inherited)
+    monkeypatch.setattr(runner, "run_dqn", inherited)
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
             "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--workers", "2"]
     assert main([*argv, "--device", "cpu", "--out", str(tmp_path / "a")]) == 2
     assert "RuntimeError: forked" in capsys.readouterr().out
     # as if this machine had a GPU: the workers are spawned, and resolve auto to the CPU
-    monkeypatch.setattr(experiment, "resolve_device", lambda name: torch.device("cuda"))
-    monkeypatch.setattr("testbed.cli._device", lambda name: torch.device("cuda"))
+    monkeypatch.setattr(runner, "resolve_device", lambda name: torch.device("cuda"))
+    monkeypatch.setattr("testbed.cli.arguments.device", lambda name: torch.device("cuda"))
     assert main([*argv, "--out", str(tmp_path / "b")]) == 0
     assert len(list((tmp_path / "b" / "cells").glob("*.json"))) == 2
 
 
 def test_on_ray_a_gpu_is_asked_for_only_by_cells_that_compute_on_it(tmp_path, monkeypatch):
-    from testbed import experiment, ray_jobs
+    from testbed import ray_jobs
+    from testbed.experiments import protocols, runner
 
     asked = {}
 
@@ -740,14 +757,14 @@ def test_on_ray_a_gpu_is_asked_for_only_by_cells_that_compute_on_it(tmp_path, mo
         yield from ()
 
     monkeypatch.setattr(ray_jobs, "as_completed", submitted)
-    protocol = experiment.PROTOCOLS["mountain-car", "smoke"]
-    cells = [experiment.Cell("mountain-car", agent, 1, 0)
+    protocol = protocols.PROTOCOLS["mountain-car", "smoke"]
+    cells = [protocols.Cell("mountain-car", agent, 1, 0)
              for agent in ("active-inference", "dqn-state")]
     for device, expected in (("cuda:1", {"active-inference": ("cuda", 1),  # the task's one GPU
                                          "dqn-state": ("cpu", 0)}),
                              ("auto", {"active-inference": ("auto", 0),
                                        "dqn-state": ("auto", 0)})):
-        with experiment._results(cells, protocol, 1, "local", tmp_path, device=device) as done:
+        with runner._results(cells, protocol, 1, "local", tmp_path, device=device) as done:
             assert list(done) == []
         assert asked == expected
 
@@ -756,14 +773,17 @@ def test_on_ray_a_gpu_is_asked_for_only_by_cells_that_compute_on_it(tmp_path, mo
 def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp_path,
                                                                                monkeypatch):
     pytest.importorskip("ray")
-    from testbed import experiment
+    from testbed.experiments import (
+        runner,
+        store,
+    )
 
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
             "--seeds", "1", "--agents", "dqn-state,active-inference", "--budgets", "1"]
     assert main([*argv, "--out", str(tmp_path / "local")]) == 0
     stored = []
-    store = experiment.store_cell
-    monkeypatch.setattr(experiment, "store_cell",
+    store = store.store_cell
+    monkeypatch.setattr(runner, "store_cell",
                         lambda r, out, protocol: stored.append(r) or store(r, out, protocol))
     assert main([*argv, "--ray", "--out", str(tmp_path / "ray")]) == 0
     assert sorted(r["agent"] for r in stored) == ["active-inference", "dqn-state"]  # by the driver
@@ -778,7 +798,7 @@ def test_cells_on_a_local_ray_instance_match_local_ones_and_are_written_here(tmp
 
 
 def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_path, capsys):
-    from testbed.experiment import seed_ranges
+    from testbed.experiments.report import seed_ranges
 
     assert seed_ranges([7, 0, 1, 2, 9, 10]) == "0 to 2, 7, 9 to 10"
     out = tmp_path / "se"
@@ -834,16 +854,16 @@ def test_report_prints_every_cell_and_the_grid_progress_and_runs_nothing(tmp_pat
 
 
 def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypatch, capsys):
-    from testbed import experiment
+    from testbed.experiments import dqn, protocols, runner
 
-    run_dqn = experiment.run_dqn
+    run_dqn = dqn.run_dqn
 
-    def broken_for_seed_0(cell, protocol, say=experiment._silent, device="cpu"):
+    def broken_for_seed_0(cell, protocol, say=protocols.silent, device="cpu"):
         if cell.seed == 0:
             raise RuntimeError("replay buffer exploded")
         return run_dqn(cell, protocol, say, device)
 
-    monkeypatch.setattr(experiment, "run_dqn", broken_for_seed_0)
+    monkeypatch.setattr(runner, "run_dqn", broken_for_seed_0)
     out = tmp_path / "se"
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
             "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out),
@@ -859,7 +879,7 @@ def test_a_failing_cell_is_reported_and_the_others_are_stored(tmp_path, monkeypa
               "--seeds", "2", "--out", str(out), "--report"]
     assert main(report) == 0
     assert "1 cell failed and not retried yet (dqn-state-1ep-seed0)" in capsys.readouterr().out
-    monkeypatch.setattr(experiment, "run_dqn", run_dqn)
+    monkeypatch.setattr(runner, "run_dqn", run_dqn)
     assert main(argv) == 0
     assert "1 cell to run" in capsys.readouterr().out
     assert not failure.exists()  # the retry succeeded
@@ -872,7 +892,8 @@ def test_a_cell_records_what_produced_it():
 
     import torch
 
-    from testbed.experiment import PROTOCOLS, Cell, compute_cell
+    from testbed.experiments.protocols import PROTOCOLS, Cell
+    from testbed.experiments.runner import compute_cell
 
     cell = Cell("mountain-car", "dqn-state", 1, 0)
     provenance = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"])["provenance"]
@@ -895,7 +916,8 @@ def test_cuda_on_a_local_ray_instance_is_refused_on_a_machine_without_it(tmp_pat
 
 
 def test_a_failed_rerun_of_a_superseded_cell_is_reported_as_failed(tmp_path):
-    from testbed.experiment import EPISODE_EPSILON, unretried_failures
+    from testbed.experiments.dqn import EPISODE_EPSILON
+    from testbed.experiments.report import unretried_failures
 
     (tmp_path / "cells").mkdir()
     (tmp_path / "failures").mkdir()
@@ -911,7 +933,7 @@ def test_a_failed_rerun_of_a_superseded_cell_is_reported_as_failed(tmp_path):
 def test_uncommitted_changes_are_those_of_the_code_not_of_results(tmp_path):
     import subprocess
 
-    from testbed.experiment import _checkout_state
+    from testbed.experiments.provenance import checkout_state
 
     def git(*args):
         subprocess.run(["git", "-C", str(tmp_path), *args], check=True, capture_output=True)
@@ -923,29 +945,31 @@ def test_uncommitted_changes_are_those_of_the_code_not_of_results(tmp_path):
     git("init", "-q")
     git("add", ".")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "first")
-    clean = _checkout_state(tmp_path)
+    clean = checkout_state(tmp_path)
     assert len(clean["commit"]) == 40 and clean["uncommitted_changes"] is False
     (tmp_path / "results" / "cell.json").write_text('{"success_rate": 1}')  # a finished cell
     (tmp_path / "testbed" / "new.py").write_text("")  # untracked: not what ran
-    assert _checkout_state(tmp_path)["uncommitted_changes"] is False
+    assert checkout_state(tmp_path)["uncommitted_changes"] is False
     (tmp_path / "testbed" / "code.py").write_text("x = 2\n")
-    assert _checkout_state(tmp_path) == {"commit": clean["commit"], "uncommitted_changes": True}
-    assert _checkout_state(tmp_path / "nowhere") == {"commit": None, "uncommitted_changes": None}
+    assert checkout_state(tmp_path) == {"commit": clean["commit"], "uncommitted_changes": True}
+    assert checkout_state(tmp_path / "nowhere") == {"commit": None, "uncommitted_changes": None}
 
 
 def test_a_cell_says_where_the_checkout_stood_when_it_moved_on_after_the_code_was_imported(
         monkeypatch):
-    from testbed import experiment
+    from testbed.experiments import (
+        provenance,
+    )
 
     states = iter([{"commit": "a" * 40, "uncommitted_changes": False}] * 2
                   + [{"commit": "b" * 40, "uncommitted_changes": True}])
-    monkeypatch.setattr(experiment, "_checkout_state", lambda: next(states))
-    experiment.provenance.cache_clear()
+    monkeypatch.setattr(provenance, "checkout_state", lambda: next(states))
+    provenance.provenance.cache_clear()
     try:
-        assert "checkout_at_cell_start" not in experiment.cell_provenance()
-        moved_on = experiment.cell_provenance()
+        assert "checkout_at_cell_start" not in provenance.cell_provenance()
+        moved_on = provenance.cell_provenance()
     finally:
-        experiment.provenance.cache_clear()
+        provenance.provenance.cache_clear()
     assert moved_on["commit"] == "a" * 40 and moved_on["uncommitted_changes"] is False
     assert moved_on["checkout_at_cell_start"] == {"commit": "b" * 40,
                                                   "uncommitted_changes": True}
@@ -965,14 +989,14 @@ def test_a_terminated_experiment_leaves_no_process_no_work_folder_and_no_result(
 
     script = """
 import os, pathlib, sys, time
-from testbed import experiment
+from testbed.experiments import runner
 def slow_cell(cell, protocol, work, reused=None, say=None, device="cpu"):
     (work / "data").write_bytes(b"x" * 1000)
     os.write(1, f"{os.getpid()} {work}\\n".encode())  # one write: the workers share the pipe
     time.sleep(120)
-experiment.run_active_inference = slow_cell  # forked pool workers inherit it
-experiment.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2]),
-               agents=["active-inference"], budgets=[1], device="cpu")  # forked, so patched
+runner.run_active_inference = slow_cell  # forked pool workers inherit it
+runner.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2]),
+           agents=["active-inference"], budgets=[1], device="cpu")  # forked, so patched
 """
     out = tmp_path / "se"
     scratch = tmp_path / "tmp"
@@ -1010,7 +1034,7 @@ experiment.run("mountain-car", "smoke", 2, sys.argv[1], workers=int(sys.argv[2])
 
 
 def test_the_figure_shows_the_seeds_spread_of_an_arm_run_at_one_budget(tmp_path):
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     def cells(rates):
         return [{"agent": "active-inference-plus-long", "budget": 100, "seed": seed,
@@ -1025,7 +1049,7 @@ def test_the_figure_shows_the_seeds_spread_of_an_arm_run_at_one_budget(tmp_path)
 def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     points = []
     save = matplotlib.figure.Figure.savefig
@@ -1048,7 +1072,7 @@ def test_the_figure_sets_arms_with_equal_scores_side_by_side(tmp_path, monkeypat
 def test_the_figure_breaks_an_arms_line_at_a_budget_it_has_not_run(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     drawn = {}
     save = matplotlib.figure.Figure.savefig
@@ -1090,7 +1114,7 @@ def _recorded_labels(monkeypatch) -> list:
 
 
 def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypatch):
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     placed = _recorded_labels(monkeypatch)
     full = [{"agent": "dqn-state", "budget": budget, "seed": seed, "success_rate": 0.0,
@@ -1108,7 +1132,7 @@ def test_the_figure_stacks_seed_labels_of_nearly_equal_points(tmp_path, monkeypa
 
 def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp_path,
                                                                           monkeypatch):
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     placed = _recorded_labels(monkeypatch)
     cells = [{"agent": agent, "budget": budget, "seed": seed, "success_rate": 0.75,
@@ -1127,7 +1151,7 @@ def test_the_figure_keeps_a_seed_label_at_the_largest_budget_inside_the_axes(tmp
 def test_the_figure_labels_the_budgets_run_in_plain_numbers(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     labels = []
     save = matplotlib.figure.Figure.savefig
@@ -1150,7 +1174,7 @@ def test_the_figure_of_no_finished_cells_says_so(tmp_path, monkeypatch):
 
     import matplotlib.figure
 
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     drawn = []
     save = matplotlib.figure.Figure.savefig
@@ -1171,7 +1195,7 @@ def test_the_figure_of_no_finished_cells_says_so(tmp_path, monkeypatch):
 def test_a_report_waits_for_one_that_another_run_is_writing(tmp_path):
     import fcntl
 
-    from testbed.experiment import report
+    from testbed.experiments.report import report
 
     (tmp_path / "cells").mkdir()
     cell = {"task": "mountain-car", "agent": "dqn-state", "budget": 10, "seed": 0,
@@ -1218,7 +1242,7 @@ def test_a_damaged_cell_or_manifest_is_named_and_refused_before_anything_runs(tm
 
 
 def test_the_summary_is_the_mean_and_population_spread_over_seeds(tmp_path):
-    from testbed.experiment import report
+    from testbed.experiments.report import report
 
     (tmp_path / "cells").mkdir()
     for seed, (rate, total) in enumerate([(0.0, -200.0), (0.5, -150.0), (1.0, -100.0)]):
@@ -1239,12 +1263,12 @@ def test_the_summary_is_the_mean_and_population_spread_over_seeds(tmp_path):
 
 
 def test_an_episode_succeeds_by_its_info_else_by_terminating():
-    from testbed.experiment import _evaluate
+    from testbed.experiments.evaluation import evaluate
 
     def success(info, limit=None):
         env = EndsAfter(3, info)
         env = gym.wrappers.TimeLimit(env, limit) if limit else env
-        return _evaluate(env, lambda _: 0, episodes=2)["success_rate"]
+        return evaluate(env, lambda _: 0, episodes=2)["success_rate"]
 
     assert success({"success": False}) == 0.0  # racing's crash off the playfield terminates
     assert success({"success": True}) == 1.0
@@ -1260,7 +1284,8 @@ def test_a_cell_interrupted_while_stored_leaves_the_stored_one_as_it_was(tmp_pat
     import io
 
     from testbed import atomic
-    from testbed.experiment import KEPT_MODEL_FILES, store_cell
+    from testbed.experiments.kept_models import KEPT_MODEL_FILES
+    from testbed.experiments.store import store_cell
     from training.trainer import FORMAT_VERSION
 
     (tmp_path / "cells").mkdir()
@@ -1296,16 +1321,21 @@ def test_a_pool_worker_killed_mid_cell_fails_its_cells_and_a_rerun_does_only_tho
         tmp_path, monkeypatch, capsys):
     import signal
 
-    from testbed import experiment
+    from testbed.experiments import (
+        dqn,
+        protocols,
+        runner,
+        wording,
+    )
 
-    run_dqn = experiment.run_dqn
+    run_dqn = dqn.run_dqn
 
-    def killed_on_seed_0(cell, protocol, say=experiment._silent, device="cpu"):
+    def killed_on_seed_0(cell, protocol, say=protocols.silent, device="cpu"):
         if cell.seed == 0:
             os.kill(os.getpid(), signal.SIGKILL)  # as the OOM killer would
         return run_dqn(cell, protocol, say, device)
 
-    monkeypatch.setattr(experiment, "run_dqn", killed_on_seed_0)
+    monkeypatch.setattr(runner, "run_dqn", killed_on_seed_0)
     out = tmp_path / "se"
     argv = ["experiment", "sample-efficiency", "--task", "mountain-car", "--preset", "smoke",
             "--seeds", "2", "--agents", "dqn-state", "--budgets", "1", "--out", str(out),
@@ -1318,9 +1348,9 @@ def test_a_pool_worker_killed_mid_cell_fails_its_cells_and_a_rerun_does_only_tho
     stored = {name for name in names if (out / "cells" / f"{name}.json").is_file()}
     failed = {name for name in names if (out / "failures" / f"{name}.txt").is_file()}
     assert "dqn-state-1ep-seed0" not in stored and stored | failed == set(names)
-    monkeypatch.setattr(experiment, "run_dqn", run_dqn)
+    monkeypatch.setattr(runner, "run_dqn", run_dqn)
     assert main(argv) == 0
-    assert f"{experiment.cells(len(failed))} to run, {len(stored)} already done" in (
+    assert f"{wording.cells(len(failed))} to run, {len(stored)} already done" in (
         capsys.readouterr().out)
     assert not list((out / "failures").glob("*.txt"))
     assert all((out / "cells" / f"{name}.json").is_file() for name in names)
@@ -1340,7 +1370,7 @@ def test_ray_asked_for_where_it_is_not_installed_is_refused_before_any_cell(
 def test_the_racing_figure_plots_mean_returns_and_mountain_car_success(tmp_path, monkeypatch):
     import matplotlib.figure
 
-    from testbed.experiment import write_figure
+    from testbed.experiments.report import write_figure
 
     drawn = []
     save = matplotlib.figure.Figure.savefig

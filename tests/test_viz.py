@@ -179,7 +179,7 @@ def test_scene_colours_are_the_ones_mujoco_draws_materials_and_randomised_rgba_a
     import mujoco
     import numpy as np
 
-    from viz.recording import DEFAULT_GEOM_RGBA, _geom_colour
+    from viz.scene import DEFAULT_GEOM_RGBA, geom_colour
 
     env = gym.make("testbed/Warehouse-v0", obs_mode="state")
     env.reset(seed=0)
@@ -196,7 +196,7 @@ def test_scene_colours_are_the_ones_mujoco_draws_materials_and_randomised_rgba_a
     assert recoloured and len(with_material) > len(recoloured)  # both kinds are checked
     for geom, rgba in drawn.items():
         expected = (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
-        assert np.array_equal(_geom_colour(model, geom), expected), model.geom(geom).name
+        assert np.array_equal(geom_colour(model, geom), expected), model.geom(geom).name
     env.close()
 
 
@@ -218,7 +218,7 @@ def test_the_blueprint_gives_each_policys_imagined_picture_a_view_of_its_own():
 def test_a_geom_whose_material_is_transparent_is_not_logged_and_a_recoloured_one_is_again():
     import mujoco
 
-    from viz.recording import _log_geometry
+    from viz.scene import log_geometry
 
     model = mujoco.MjModel.from_xml_string("""<mujoco><asset>
         <material name="glass" rgba="1 1 1 0"/><material name="red" rgba="1 0 0 1"/></asset>
@@ -227,11 +227,11 @@ def test_a_geom_whose_material_is_transparent_is_not_logged_and_a_recoloured_one
     logged = []
     stream = types.SimpleNamespace(log=lambda path, *args, **kwargs: logged.append(path))
     signatures = {}
-    drawn = _log_geometry(stream, model, signatures)
+    drawn = log_geometry(stream, model, signatures)
     assert [path for _, path in drawn] == ["scene/geoms/crate"]  # MuJoCo draws no pane
     logged.clear()
     model.mat_rgba[model.geom_matid[1]] = [0, 0, 1, 1]  # the crate's material turns blue
-    _log_geometry(stream, model, signatures)
+    log_geometry(stream, model, signatures)
     assert "scene/geoms/crate" in logged
 
 

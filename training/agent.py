@@ -14,7 +14,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from testbed import atomic  # stdlib only, as testbed.faults in the trainer
+from testbed import atomic, datasets
 from training.data import action_vectors
 from training.devices import forked_rng
 from training.model import Gaussian, StateSpaceModel
@@ -79,10 +79,8 @@ def whitening_from_dataset(model: StateSpaceModel, directory) -> RiskMetric:
     Directions in which the states vary less than the transition's own noise are floored at
     that noise (its mean variance there): whitening them fully would blow the imagined noise
     up until it, not the distance to the preference, decides the risk."""
-    import minari
-
     states, noise = [], []
-    for episode in minari.MinariDataset(str(directory)).iterate_episodes():
+    for episode in datasets.open_dataset(directory).iterate_episodes():
         means = posterior_states(model, episode.observations, episode.actions)
         actions = torch.as_tensor(action_vectors(np.asarray(episode.actions), model.action_space))
         states.append(means)
@@ -130,8 +128,6 @@ def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 
     of the initial-state distribution, as the model's latent space holds it. The filter's
     samples behind the means come from a generator seeded with ``seed``, so the states do
     not depend on what the caller drew before."""
-    import minari
-
     if model.is_image:
         raise ValueError("initial states are found by decoding every candidate state at every "
                          "step of every episode, which is for vector observations; this model "
@@ -139,7 +135,7 @@ def initial_states_from_dataset(model: StateSpaceModel, directory, steps: int = 
     episodes, pool = [], []
     with forked_rng(model_device(model)):
         torch.manual_seed(seed)
-        for episode in minari.MinariDataset(str(directory)).iterate_episodes():
+        for episode in datasets.open_dataset(directory).iterate_episodes():
             observations = model.prepare_observations(torch.as_tensor(episode.observations))
             actions = torch.as_tensor(action_vectors(np.asarray(episode.actions),
                                                      model.action_space))

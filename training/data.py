@@ -27,6 +27,8 @@ import gymnasium as gym
 import numpy as np
 import torch
 
+from testbed import datasets
+
 
 def dataset_fingerprint(directory) -> str:
     """A short hash of the dataset's metadata: what it holds, episode and step counts included."""
@@ -76,9 +78,7 @@ def default_cache_root() -> pathlib.Path:
 
 def _build_cache(directory: pathlib.Path, target: pathlib.Path) -> None:
     """Decode every episode once into ``target`` (built in a temporary folder, then renamed)."""
-    import minari
-
-    dataset = minari.MinariDataset(directory)
+    dataset = datasets.open_dataset(directory)
     observation_space, action_space = dataset.observation_space, dataset.action_space
     lengths = [
         int(m["total_steps"]) + 1
@@ -146,8 +146,6 @@ class SequenceDataset(torch.utils.data.Dataset):
 
     def __init__(self, directory, length: int, *, cache_root=None, episodes=None,
                  absorbing: int = 0):
-        import minari
-
         if not isinstance(length, int) or length < 1:
             raise ValueError(f"sequence length must be a positive integer, got {length!r}")
         if not isinstance(absorbing, int) or absorbing < 0:
@@ -156,7 +154,7 @@ class SequenceDataset(torch.utils.data.Dataset):
         self.directory = pathlib.Path(directory)
         self.length = length
         self.fingerprint = dataset_fingerprint(self.directory)
-        dataset = minari.MinariDataset(self.directory)
+        dataset = datasets.open_dataset(self.directory)
         self.observation_space = dataset.observation_space
         self.action_space = dataset.action_space
         cache = (pathlib.Path(cache_root or default_cache_root())

@@ -20,6 +20,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from testbed import datasets
 from training.data import action_vectors
 from training.devices import forked_rng
 from training.planner import model_device
@@ -93,8 +94,6 @@ def evaluate(run_dir, data_dir, *, held_out: float = 0.2, samples: int = 10, see
 
 
 def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons) -> dict:
-    import minari
-
     horizons = tuple(sorted(set(horizons)))
     if not horizons or horizons[0] < 1:
         raise ValueError(f"open-loop horizons must be integers >= 1, got {list(horizons)}")
@@ -102,7 +101,7 @@ def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons
         raise ValueError(f"held_out is the fraction of episodes kept from the probes' fit, in "
                          f"(0, 1); got {held_out!r}")
 
-    dataset = minari.MinariDataset(data_dir)
+    dataset = datasets.open_dataset(data_dir)
     model = load_model(run_dir, dataset.observation_space, dataset.action_space)
     total = dataset.total_episodes if max_episodes is None else min(max_episodes,
                                                                     dataset.total_episodes)

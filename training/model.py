@@ -51,7 +51,9 @@ class ModelConfig:
     # > 0: the transition is an LSTM cell of this many units (the paper's warehouse model).
     # Its memory (h, c) rides in the state vector after the stochastic part, deterministic,
     # so every consumer still sees one Markov state of `StateSpaceModel.state_dim` numbers.
-    recurrent_size: int = 0
+    recurrent_size: int = dataclasses.field(default=0, metadata={
+        "help": "an LSTM transition of H units (the paper's warehouse model)", "metavar": "H",
+        "minimum": 1})
 
     def to_json(self) -> dict:
         return dataclasses.asdict(self)

@@ -33,17 +33,31 @@ LOG_2PI_E = math.log(2 * math.pi * math.e)
 DECODE_BATCH = 2048  # images per decoder call when a level's steps are decoded together
 
 
+def _option(default, flag: str, help: str, **metadata) -> dataclasses.Field:
+    """A field with the flag and help text the command line shows for it."""
+    return dataclasses.field(default=default, metadata={"flag": flag, "help": help, **metadata})
+
+
 @dataclasses.dataclass
 class PlannerConfig:
-    horizon: int = 30  # K, steps each policy is repeated
-    depth: int = 3  # D, levels of the tree
-    samples: int = 100  # N, belief samples per branch
-    rho: float = 0.1  # trades risk against ambiguity (eq. 10)
-    gamma: float = 1.0  # precision of the softmax over policies (the paper gives none)
-    ambiguity: str = "sample"  # "sample" (the paper's) or "expected" (likelihood entropy)
-    selection: str = "argmin"  # "argmin" (the paper's) or "sample" from softmax(-gamma G)
-    pixel_variance_floor: float = 1e-4
-    state_variance_floor: float = 1e-6
+    """The planner's settings; the CLI's flags are generated from these fields (their
+    ``metadata``), so a new option is one field here."""
+
+    horizon: int = _option(30, "--K", "K: steps each policy repeats")
+    depth: int = _option(3, "--D", "D: levels of the tree")
+    samples: int = _option(100, "--N", "N: belief samples per branch")
+    rho: float = _option(0.1, "--rho", "rho: trades risk against ambiguity (eq. 10)")
+    gamma: float = _option(1.0, "--gamma", "precision of the softmax over policies (the paper "
+                                           "gives none)")
+    ambiguity: str = _option("sample", "--ambiguity", "entropy of the sampled observations "
+                             "(the paper's) or the likelihood's expected entropy",
+                             choices=("sample", "expected"))
+    selection: str = _option("argmin", "--selection", "the lowest G (the paper's) or a draw "
+                             "from softmax(-gamma G)", choices=("argmin", "sample"))
+    pixel_variance_floor: float = _option(1e-4, "--pixel-variance-floor",
+                                          "floor of the decoded pixels' variance")
+    state_variance_floor: float = _option(1e-6, "--state-variance-floor",
+                                          "floor of the imagined states' variance")
 
     def validate(self) -> None:
         for name, letter in (("horizon", "K"), ("depth", "D"), ("samples", "N")):  # the paper's

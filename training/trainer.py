@@ -20,9 +20,8 @@ from collections.abc import Callable
 import gymnasium as gym
 import torch
 
-from testbed import atomic  # stdlib only, as testbed.faults
+from testbed import atomic, datasets
 from testbed.faults import fault_point
-from training import LR_SCHEDULES
 from training.data import SequenceDataset, dataset_fingerprint
 from training.devices import resolve_device
 from training.model import (
@@ -32,6 +31,7 @@ from training.model import (
     check_observation_space,
     free_energy,
 )
+from training.presets import LR_SCHEDULES, PIXELS, PRESETS, VECTOR, WAREHOUSE_PIXELS
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -42,24 +42,48 @@ class CheckpointError(ValueError):
     """A checkpoint cannot be used here; the message says why."""
 
 
+def _setting(default, help: str, **metadata) -> dataclasses.Field:
+    """A field with the help text ``testbed train`` shows for its flag, and what the flag
+    accepts (``minimum``, ``strict``: a number at least, or above, that bound)."""
+    return dataclasses.field(default=default, metadata={"help": help, **metadata})
+
+
 @dataclasses.dataclass
 class TrainConfig:
-    batch_size: int = 32
-    sequence_length: int = 100
-    learning_rate: float = 1e-4
-    steps: int = 10_000
-    minutes: float | None = None  # stop after this long (checkpointed), whatever ``steps`` says
-    seed: int = 0
-    log_every: int = 50
-    checkpoint_every: int = 500
-    snapshot_every: int = 0  # also keep snapshots/step-N.pt every N steps (0: off), for curves
-    free_nats: float = 0.0
-    kl_weight: float = 1.0
-    absorbing: int = 0  # steps a terminated episode is held at its end (0: the paper's data)
-    overshooting: int = 0  # open-loop horizon of the multi-step prediction term (0: eq. 8)
-    overshooting_weight: float = 1.0
-    lr_schedule: str = "constant"  # or "cosine": anneal to 0 over ``steps`` (a converged end)
-    clip_grad_norm: float = 0.0  # rescale gradients whose global norm exceeds this (0: off)
+    """How a model is trained; the presets (:mod:`training.presets`) override these defaults,
+    and ``testbed train``'s flags are generated from these fields."""
+
+    batch_size: int = _setting(32, "sequences per optimiser step", minimum=1)
+    sequence_length: int = _setting(100, "steps per training sequence", minimum=1)
+    learning_rate: float = _setting(1e-4, "Adam's rate", minimum=0, strict=True)
+    steps: int = _setting(10_000, "optimiser steps", minimum=1)
+    minutes: float | None = _setting(None, "stop after this many minutes (checkpointed), "
+                                           "whatever --steps says", minimum=0, strict=True)
+    seed: int = _setting(0, "seeds the networks' initialisation and the batches", minimum=0)
+    log_every: int = _setting(50, "steps between metrics.jsonl lines", minimum=1)
+    checkpoint_every: int = _setting(500, "steps between checkpoints", minimum=1)
+    snapshot_every: int = _setting(0, "keep RUN/snapshots/step-00000N.pt (8 digits) every N "
+                                      "steps, for learning curves (0: none)", metavar="N",
+                                   minimum=0)
+    free_nats: float = _setting(0.0, "KL below this many nats is not penalised (0: eq. 8)",
+                                minimum=0)
+    kl_weight: float = _setting(1.0, "weight of eq. 8's KL term", minimum=0)
+    absorbing: int = _setting(0, "hold each episode that reached its goal at its last "
+                                 "observation for STEPS more steps, so the model learns the goal "
+                                 "is absorbing (beyond the paper; 0 trains on the data as "
+                                 "recorded)", metavar="STEPS", minimum=0)
+    overshooting: int = _setting(0, "add to eq. 8 the fit of observations imagined H steps "
+                                    "open loop, as the planner imagines them (beyond the paper; "
+                                    "0: off)", metavar="H", minimum=0)
+    overshooting_weight: float = _setting(1.0, "weight of the --overshooting term against "
+                                               "eq. 8", metavar="W", minimum=0)
+    lr_schedule: str = _setting("constant", "cosine: anneal the rate to 0 over --steps, so "
+                                            "training ends converged rather than wherever the "
+                                            "last noisy step left it", choices=LR_SCHEDULES)
+    clip_grad_norm: float = _setting(0.0, "rescale each step's gradients to a global norm of at "
+                                          "most MAX (beyond the paper; 0: off); metrics.jsonl "
+                                          "logs the norm before clipping as grad_norm",
+                                     metavar="MAX", minimum=0)
 
     def __post_init__(self):
         self.validate()
@@ -104,82 +128,23 @@ def _check_int(name: str, value, low: int) -> None:
 # ----- presets ------------------------------------------------------------------------------------
 def preset(name: str, observation_space: gym.Space,
            env_id: str | None = None) -> tuple[ModelConfig, TrainConfig]:
-    """``paper`` (ARCHITECTURE.md's table), ``cpu`` (for 2 CPU cores), ``debug`` (for tests).
-
-    ``paper`` on pixels is car racing's model, or with a warehouse ``env_id`` the warehouse
-    robot's: 128 states, an LSTM cell of 400 read out linearly, batch 128 x 10 (the paper
-    gives Adam but no rate: 1e-4, as its other tasks). It is GPU-scale: one racing step
-    (32 x 15 frames, forward and backward) takes 6 to 9 s on two CPU cores; ``cpu`` narrows
-    the convolutions, halves the batch and raises the rate to 3e-4.
-    For vectors ``cpu`` is the paper's model with Adam at 3e-3 instead of 1e-4: in 10 minutes
-    (about 6,500 steps) 1e-4 leaves the unobserved velocity half learned (MLP probe R^2
-    0.45 to 0.75), 3e-3 learns it (0.95).
-    """
+    """The configs of preset ``name`` (:data:`training.presets.PRESETS`) for a model of
+    ``observation_space``: each the dataclass's defaults with the preset's overrides."""
     check_observation_space(observation_space)
-    image = len(observation_space.shape) == 3
-    if name == "paper":
-        if image and env_id is not None and "Warehouse" in env_id:
-            return (
-                ModelConfig(state_size=128, hidden_size=400, hidden_layers=0,
-                            recurrent_size=400, encoder_hidden=0),
-                TrainConfig(batch_size=128, sequence_length=10),
-            )
-        if image:  # car racing: 16 states, MLP 128, conv VAE of table A1, batch 32 x 15
-            return (
-                ModelConfig(state_size=16, hidden_size=128, hidden_layers=1,
-                            decoder_base_channels=16),
-                TrainConfig(batch_size=32, sequence_length=15),
-            )
-        return ModelConfig(state_size=4, hidden_size=20, hidden_layers=2), TrainConfig()
-    if name == "cpu":
-        if image:
-            return (
-                ModelConfig(
-                    state_size=16,
-                    hidden_size=128,
-                    hidden_layers=1,
-                    encoder_channels=(8, 16, 32, 64, 64),
-                    decoder_channels=(64, 32, 16, 8),
-                ),
-                TrainConfig(batch_size=16, sequence_length=15, learning_rate=3e-4),
-            )
-        return (
-            ModelConfig(state_size=4, hidden_size=20, hidden_layers=2),
-            TrainConfig(learning_rate=3e-3),  # 10 CPU minutes learn the unobserved velocity
-        )
-    if name == "debug":
-        if image:
-            return (
-                ModelConfig(
-                    state_size=4,
-                    hidden_size=16,
-                    hidden_layers=1,
-                    image_size=16,
-                    encoder_channels=(4, 8),
-                    decoder_channels=(8, 4),
-                    encoder_hidden=16,
-                ),
-                TrainConfig(
-                    batch_size=4,
-                    sequence_length=5,
-                    steps=20,
-                    log_every=5,
-                    checkpoint_every=10,
-                    learning_rate=1e-3,
-                ),
-            )
-        return (
-            ModelConfig(state_size=4, hidden_size=16, hidden_layers=1),
-            TrainConfig(
-                batch_size=8,
-                sequence_length=10,
-                steps=50,
-                log_every=10,
-                checkpoint_every=20,
-                learning_rate=1e-3,
-            ),
-        )
-    raise ValueError(f"unknown preset {name!r}; choose paper, cpu or debug")
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; choose {', '.join(PRESETS)}")
+    model, train = PRESETS[name][preset_kind(name, observation_space, env_id)]
+    return ModelConfig(**model), TrainConfig(**train)
+
+
+def preset_kind(name: str, observation_space: gym.Space, env_id: str | None) -> str:
+    """Which row of preset ``name`` fits: ``vector``, ``pixels`` or, where the preset has
+    one, the warehouse robot's ``warehouse-pixels``."""
+    if len(observation_space.shape) != 3:
+        return VECTOR
+    if env_id is not None and "Warehouse" in env_id and WAREHOUSE_PIXELS in PRESETS[name]:
+        return WAREHOUSE_PIXELS
+    return PIXELS
 
 
 # ----- checkpoints --------------------------------------------------------------------------------
@@ -253,10 +218,9 @@ def dataset_environment(data_dir) -> dict:
     """The env id and kwargs the dataset was recorded with (empty if it does not say), kept
     in the run's config.json so that the model can act after its dataset is gone."""
     try:
-        metadata = json.loads((pathlib.Path(data_dir) / "metadata.json").read_text())
-        request = metadata["testbed"]["request"]
+        request = datasets.recorded_request(data_dir)
         return {"env_id": request["env_id"], "env_kwargs": dict(request.get("env_kwargs", {}))}
-    except (OSError, KeyError, TypeError, json.JSONDecodeError):
+    except (datasets.DatasetError, KeyError, TypeError):
         return {}
 
 
@@ -286,10 +250,8 @@ def train(
         )
     payload = None
     if resume and checkpoint_path.exists():  # checked before the dataset is decoded
-        import minari
-
         payload = load_checkpoint(checkpoint_path)
-        signature = json.dumps(_space_signature(minari.MinariDataset(data_dir)), sort_keys=True)
+        signature = json.dumps(_space_signature(datasets.open_dataset(data_dir)), sort_keys=True)
         if payload["spaces"] != signature:
             raise CheckpointError(
                 f"{checkpoint_path} was trained on other spaces: {payload['spaces']} vs {signature}"

@@ -12,7 +12,7 @@ import minari
 import numpy as np
 import pytest
 
-from testbed import datasets
+from testbed import datasets, generation
 from testbed.cli import main
 
 REQUEST = datasets.GenerationRequest(
@@ -53,7 +53,7 @@ def _assert_same(a, b):
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     directory = tmp_path_factory.mktemp("reference") / "data"
-    datasets.generate(directory, REQUEST)
+    generation.generate(directory, REQUEST)
     return directory
 
 
@@ -82,8 +82,8 @@ def test_one_and_two_workers_give_identical_pixel_datasets(tmp_path):
         12,
         env_kwargs={"obs_mode": "pixels", "image_size": 16},
     )
-    datasets.generate(tmp_path / "one", request, workers=1)
-    datasets.generate(tmp_path / "two", request, workers=2)
+    generation.generate(tmp_path / "one", request, workers=1)
+    generation.generate(tmp_path / "two", request, workers=2)
     one, two = _contents(tmp_path / "one"), _contents(tmp_path / "two")
     assert one[0][0].shape[1:] == (16, 16, 3) and one[0][0].dtype == np.uint8
     _assert_same(one, two)
@@ -116,7 +116,7 @@ def test_kill_9_then_resume_gives_the_uninterrupted_dataset(point, reference, tm
     ]
     killed = subprocess.run(
         command,
-        env={**os.environ, datasets.FAULT_ENV: f"{point}:3"},
+        env={**os.environ, generation.FAULT_ENV: f"{point}:3"},
         capture_output=True,
         text=True,
         timeout=300,
@@ -181,9 +181,9 @@ def test_an_error_mid_recording_leaves_every_finished_episode_in_the_index(tmp_p
 
     request = dataclasses.replace(REQUEST, episodes=30, max_steps=4)
     with pytest.raises(RuntimeError, match="stopped by the test"):
-        datasets.generate(tmp_path / "data", request, progress=stop_at_19)
+        generation.generate(tmp_path / "data", request, progress=stop_at_19)
     assert minari.MinariDataset(tmp_path / "data").total_episodes == 19
-    datasets.generate(tmp_path / "data", request, resume=True)
+    generation.generate(tmp_path / "data", request, resume=True)
     assert minari.MinariDataset(tmp_path / "data").total_episodes == 30
 
 
@@ -194,7 +194,7 @@ def test_existing_folder_is_refused_without_resume_or_overwrite(reference, tmp_p
     assert "--resume" in capsys.readouterr().err
     assert (reference / "metadata.json").read_bytes() == before
     with pytest.raises(datasets.DatasetError, match="must repeat the original request"):
-        datasets.generate(
+        generation.generate(
             reference,
             datasets.GenerationRequest(
                 REQUEST.env_id,
@@ -212,7 +212,7 @@ def test_existing_folder_is_refused_without_resume_or_overwrite(reference, tmp_p
 def test_overwrite_refuses_a_folder_that_is_not_a_dataset(tmp_path):
     (tmp_path / "notes.txt").write_text("mine")
     with pytest.raises(datasets.DatasetError, match="not a dataset folder"):
-        datasets.generate(tmp_path, REQUEST, overwrite=True)
+        generation.generate(tmp_path, REQUEST, overwrite=True)
     assert (tmp_path / "notes.txt").read_text() == "mine"
 
 
@@ -229,7 +229,7 @@ def test_overwrite_refuses_a_folder_that_is_not_a_dataset(tmp_path):
 def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
     fields = {**REQUEST.to_json(), **change}
     with pytest.raises(datasets.DatasetError, match=message):
-        datasets.generate(tmp_path / "data", datasets.GenerationRequest(**fields))
+        generation.generate(tmp_path / "data", datasets.GenerationRequest(**fields))
     assert not (tmp_path / "data").exists()
 
 
@@ -240,7 +240,7 @@ def test_an_interrupted_pool_starts_no_new_episodes(tmp_path):
     request = datasets.GenerationRequest("testbed/MountainCar-v1", 40, "random", 0, 100,
                                          env_kwargs={"obs_mode": "pixels", "image_size": 16})
     with pytest.raises(KeyboardInterrupt):
-        datasets.generate(tmp_path / "data", request, workers=2, progress=interrupt)
+        generation.generate(tmp_path / "data", request, workers=2, progress=interrupt)
     # the episodes running, or handed to a worker, when it came; not the other thirty-odd
     shards = {int(path.name) for path in (tmp_path / "data").glob("episodes/*")}
     assert len(shards) <= 8
@@ -253,7 +253,7 @@ def test_a_shard_cut_short_by_a_crash_is_recorded_again_on_resume(reference, tmp
     crashed = tmp_path / "crashed"
     shutil.copytree(reference, crashed)
     (crashed / "episodes" / "000004" / "metadata.json").write_text("")  # lost before its sync
-    datasets.generate(crashed, REQUEST, resume=True)
+    generation.generate(crashed, REQUEST, resume=True)
     _assert_same(_contents(crashed), _contents(reference))
 
 
@@ -289,11 +289,11 @@ def test_a_folder_another_generate_is_writing_is_refused(reference, tmp_path):
         fcntl.flock(held, fcntl.LOCK_EX | fcntl.LOCK_NB)
         for flags in ({"resume": True}, {"overwrite": True}):
             with pytest.raises(datasets.DatasetError, match="another testbed generate is writing"):
-                datasets.generate(busy, REQUEST, **flags)
+                generation.generate(busy, REQUEST, **flags)
     finally:
         os.close(held)
     _assert_same(_contents(busy), before)
-    assert datasets.generate(busy, REQUEST, resume=True)["new_frames"] == 0  # free again
+    assert generation.generate(busy, REQUEST, resume=True)["new_frames"] == 0  # free again
 
 
 def test_the_free_space_check_counts_every_part_of_a_dict_observation(tmp_path, monkeypatch):
@@ -318,9 +318,9 @@ def test_bad_environment_arguments_are_refused_before_an_overwrite_deletes_anyth
     for kwargs in ({"obs_mode": "lidar"}, {"bogus": 1}):
         request = dataclasses.replace(REQUEST, env_kwargs=kwargs)
         with pytest.raises(datasets.DatasetError, match="cannot make testbed/MountainCar-v1"):
-            datasets.generate(kept, request, overwrite=True)
+            generation.generate(kept, request, overwrite=True)
         with pytest.raises(datasets.DatasetError, match="cannot make"):
-            datasets.generate(tmp_path / "fresh", request)
+            generation.generate(tmp_path / "fresh", request)
     assert sorted(p.relative_to(kept) for p in kept.rglob("*")) == before
     assert not (tmp_path / "fresh").exists()  # no generation.json holding the bad request
 
@@ -329,7 +329,7 @@ def test_a_file_named_as_the_output_folder_is_refused(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(datasets.DatasetError, match="is a file"):
-        datasets.generate(blocker, REQUEST, overwrite=True)
+        generation.generate(blocker, REQUEST, overwrite=True)
     assert blocker.read_text() == "x"
 
 
@@ -337,7 +337,7 @@ def test_unwritable_folder_gives_a_clear_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("x")
     with pytest.raises(datasets.DatasetError, match="cannot write to"):
-        datasets.generate(blocker / "data", REQUEST)
+        generation.generate(blocker / "data", REQUEST)
 
 
 def test_corrupted_and_truncated_datasets_are_reported(reference, tmp_path, capsys):
@@ -375,7 +375,7 @@ def test_dataset_info_and_render(reference, tmp_path, capsys):
 def test_ray_on_a_local_instance_gives_the_same_dataset(reference, tmp_path):
     pytest.importorskip("ray")
     directory = tmp_path / "ray"
-    datasets.generate(directory, REQUEST, ray_address="local")
+    generation.generate(directory, REQUEST, ray_address="local")
     _assert_same(_contents(directory), _contents(reference))
 
 
@@ -390,7 +390,7 @@ def test_dict_observations_are_stored_per_key_and_the_model_refuses_them(tmp_pat
     # the warehouse's rgbd mode is a Dict space; Minari stores it as one array per key
     request = datasets.GenerationRequest("testbed/WarehouseDiscrete-v0", 1, "expert", 0,
                                          max_steps=6, env_kwargs={"obs_mode": "rgbd"})
-    datasets.generate(tmp_path / "data", request)
+    generation.generate(tmp_path / "data", request)
     episode = next(datasets.open_dataset(tmp_path / "data").iterate_episodes())
     assert episode.observations["pixels"].shape == (7, 64, 64, 3)
     assert episode.observations["depth"].shape == (7, 64, 64)

@@ -36,13 +36,13 @@ def test_mujoco_imported_first_gives_an_error_that_names_the_import_order():
             "except RenderBackendError as error:\n    print(error)")
     result = _run(code)
     assert result.returncode == 0, result.stderr
-    assert "mujoco was imported before testbed" in result.stdout
+    assert "mujoco was imported before the testbed chose MUJOCO_GL" in result.stdout
     assert "set MUJOCO_GL=egl (or osmesa) in the environment" in result.stdout
     assert "apt-get" not in result.stdout  # nothing is missing: the order was wrong
 
 
 def test_users_backend_and_thread_count_are_honoured():
-    result = _run("import testbed, os; "
+    result = _run("import tasks, os; "
                   "print(os.environ['MUJOCO_GL'], os.environ['LP_NUM_THREADS'])",
                   MUJOCO_GL="egl", LP_NUM_THREADS="2")
     assert result.returncode == 0, result.stderr

@@ -1,0 +1,245 @@
+"""Rows of the learner: training sequences per second per preset, planner decisions, and
+the cost and size of Rerun recordings."""
+
+from __future__ import annotations
+
+import copy
+import functools
+import os
+import pathlib
+import tempfile
+import time
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from tasks.racing import PAPER_ACTIONS
+from testbed import datasets, generation, rendering
+from testbed.bench.rows import ratio_row, row, torch_threads
+from testbed.episodes import run_episode
+from training import trainer
+from training.agent import ActiveInferenceAgent
+from training.model import Gaussian, ModelConfig, StateSpaceModel
+from training.planner import Planner, PlannerConfig, discrete_policies, loop_root_G
+from viz.recording import RunRecorder, camera_view
+
+
+def _keep_rate(rates: list[float], step: int, metrics: dict, model) -> None:
+    rates.append(metrics["sequences_per_second"])
+
+
+def training_rows(env_id: str, repeats: int, presets=("paper", "cpu", "debug"),
+                  steps: int = 5) -> list[dict]:
+    """Training sequences/s per preset, on small state and pixel datasets of ``env_id``:
+    ``repeats`` windows of ``steps`` optimiser steps (one for the paper preset on pixels)
+    after a first window, which warms up, is left out.
+
+    Part of the command-line layer: it composes datasets and training, importing the
+    latter lazily.
+    """
+    rows = []
+    with tempfile.TemporaryDirectory() as folder:
+        for mode in ("state", "pixels"):
+            data = pathlib.Path(folder) / mode
+            generation.generate(data, datasets.GenerationRequest(
+                env_id, 4, "switching", 0, env_kwargs={"obs_mode": mode}))
+            space = datasets.open_dataset(data).observation_space
+            for name in presets:
+                model_config, train_config = trainer.preset(name, space)
+                window = 1 if (name == "paper" and mode == "pixels") else steps
+                train_config.steps, train_config.log_every = window * (repeats + 1), window
+                # saves only after the last window: a checkpoint is not a training step
+                train_config.checkpoint_every = train_config.steps
+                train_config.snapshot_every = 0
+                rates: list[float] = []
+                trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}", model_config,
+                              train_config, cache_root=pathlib.Path(folder) / "cache",
+                              logger=functools.partial(_keep_rate, rates))
+                rows.append(row(f"{env_id} train {mode}, preset {name} "
+                                 f"({train_config.batch_size}x{train_config.sequence_length})",
+                                 "sequences/s", rates[1:], renderer="n/a",
+                                 cpu=f"torch threads {torch_threads()}"))
+    return rows
+
+
+def _decision_ms(plan, repeats: int, decisions: int) -> list[float]:
+    samples = []
+    plan()  # warm up
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(decisions):
+            plan()
+        samples.append((time.perf_counter() - start) / decisions * 1e3)
+    return samples
+
+
+class _StepByStep:
+    """A model seen without its fused ``sample_rollout``: the planner then samples
+    ``transition`` once per imagined step."""
+    def __init__(self, model):
+        self.model, self.state_dim, self.is_image = model, model.state_dim, model.is_image
+
+    def transition(self, state, action):
+        return self.model.transition(state, action)
+
+    def likelihood(self, state):
+        return self.model.likelihood(state)
+
+
+def planner_rows(repeats: int, cpu: str) -> list[dict]:
+    """One decision of eq. 10: the paper's mountain-car settings (K=30, D=3, N=100, two
+    policies), batched and branch by branch, and a racing decision (K=10, D=2, N=2, three
+    policies, decoding 96x96 pixels with the table-A1 decoder). Untrained weights: the cost
+    does not depend on them. Part of the command-line layer (imports training lazily)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rows = []
+    try:
+        with torch.no_grad():
+            model = StateSpaceModel(gym.spaces.Box(-np.inf, np.inf, (1,), np.float32),
+                                    gym.spaces.Discrete(2), ModelConfig()).eval()
+            preference = Gaussian(torch.zeros(4), torch.ones(4))
+            planner = Planner(model, discrete_policies(2), preference,
+                              PlannerConfig(horizon=30, depth=3, samples=100))
+            belief = torch.randn(100, 4)
+            stepwise = Planner(_StepByStep(model), discrete_policies(2), preference,
+                               planner.config)
+            batched, unfused, looped = [], [], []
+            for _ in range(repeats):  # interleaved, so that all three see the same machine
+                batched += _decision_ms(lambda: planner.plan(belief), 1, 10)
+                unfused += _decision_ms(lambda: stepwise.plan(belief), 1, 10)
+                looped += _decision_ms(lambda: loop_root_G(planner, belief), 1, 3)
+            name = "decision, mountain car K=30 D=3 N=100 P=2"
+            rows.append(row(f"{name}, batched", "ms", batched, renderer="n/a", cpu=cpu))
+            rows.append(row(f"{name}, unfused rollout", "ms", unfused,
+                             renderer="n/a", cpu=cpu))
+            rows.append(ratio_row(f"{name}, unfused/fused", unfused, batched,
+                                   renderer="n/a", cpu=cpu))
+            rows.append(row(f"{name}, branch by branch", "ms", looped, renderer="n/a", cpu=cpu))
+            rows.append(ratio_row(f"{name}, loop/batched", looped, batched,
+                                   renderer="n/a", cpu=cpu))
+            finer = Planner(model, discrete_policies(2), preference,  # the same 90 steps
+                            PlannerConfig(horizon=15, depth=6, samples=100))
+            rows.append(row("decision, mountain car K=15 D=6 N=100 P=2, batched", "ms",
+                             _decision_ms(lambda: finer.plan(belief), repeats, 3),
+                             renderer="n/a", cpu=cpu))
+            pixels = StateSpaceModel(gym.spaces.Box(0, 255, (96, 96, 3), np.uint8),
+                                     gym.spaces.Box(np.array([-1, 0, 0], np.float32),
+                                                    np.array([1, 1, 1], np.float32)),
+                                     ModelConfig(state_size=16, hidden_size=128,
+                                                 hidden_layers=1)).eval()
+            planner = Planner(pixels, torch.tensor(PAPER_ACTIONS),
+                              Gaussian(torch.zeros(16), torch.ones(16)),
+                              PlannerConfig(horizon=10, depth=2, samples=2, rho=1e-4))
+            belief = torch.randn(2, 16)
+            racing = _decision_ms(lambda: planner.plan(belief), repeats, 2)
+            rows.append(row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
+                             renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
+            if torch.cuda.is_available():
+                rows += _gpu_planner_rows(model, pixels, repeats,
+                                          functools.partial(planner.plan, belief), cpu)
+    finally:
+        torch.set_num_threads(threads)
+    return rows
+
+
+def _gpu_planner_rows(model, pixels, repeats: int, racing_on_cpu, cpu: str) -> list[dict]:
+    """The mountain-car (K=15 D=6) and racing decisions planned on the GPU, and the racing
+    decision's CPU/GPU ratio (a plan ends by copying its levels to the CPU, so each
+    timed decision has finished on the device)."""
+    gpu = torch.cuda.get_device_name()
+    car = Planner(copy.deepcopy(model).cuda(), discrete_policies(2),
+                  Gaussian(torch.zeros(4), torch.ones(4)),
+                  PlannerConfig(horizon=15, depth=6, samples=100))
+    belief = torch.randn(100, 4)
+    rows = [row("decision, mountain car K=15 D=6 N=100 P=2, batched, cuda", "ms",
+                 _decision_ms(lambda: car.plan(belief), repeats, 3), renderer="n/a",
+                 cpu=cpu, gpu=gpu)]
+    racing = Planner(copy.deepcopy(pixels).cuda(), torch.tensor(PAPER_ACTIONS),
+                     Gaussian(torch.zeros(16), torch.ones(16)),
+                     PlannerConfig(horizon=10, depth=2, samples=2, rho=1e-4))
+    belief = torch.randn(2, 16)
+    on_cpu, on_gpu = [], []
+    for _ in range(repeats):  # interleaved, so that each repeat's ratio saw one machine
+        on_cpu += _decision_ms(racing_on_cpu, 1, 2)
+        on_gpu += _decision_ms(lambda: racing.plan(belief), 1, 5)
+    rows.append(row("decision, racing K=10 D=2 N=2 P=3, 240 decodes, cuda", "ms", on_gpu,
+                     renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu, gpu=gpu))
+    rows.append(ratio_row("decision, racing, cpu/cuda", on_cpu, on_gpu,
+                           renderer="n/a", cpu=cpu, gpu=gpu))
+    return rows
+
+
+def _agent_seconds(env, agent, recorder, steps: int, seed: int) -> float:
+    """Wall time of ``steps`` agent steps (act, env step, and logging when ``recorder``),
+    episode after episode through the driver; the clock starts after the first reset."""
+    clock = []
+
+    def begin(observation, info) -> None:
+        agent.reset()
+        if not clock:
+            if recorder is not None:
+                recorder.begin_episode(seed)
+            clock.append(time.perf_counter())
+
+    def logged(step, observation, action) -> None:
+        if recorder is not None:
+            physics = env.unwrapped.physics
+            recorder.log_step(observation, agent)
+            recorder.log_scene(physics.model, physics.data, **camera_view(env, observation))
+
+    done = 0
+    while done < steps:
+        done += run_episode(env, agent.act, seed=None if done else seed, on_reset=begin,
+                            before_step=logged, max_steps=steps - done).steps
+    return time.perf_counter() - clock[0]
+
+
+def recording_rows(repeats: int, cpu: str, steps: int = 40, pixel_steps: int = 1000) -> list[dict]:
+    """What Rerun logging (``testbed run --rrd``, plan panels every 10th decision, the scene)
+    costs: a mountain-car run with the paper's planner (K=30, D=3, N=100), with and without the
+    recorder, and the size of a ``pixel_steps``-step 64x64 racing recording. Untrained models:
+    the cost does not depend on the weights."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    rows = []
+    try:
+        env = gym.make("testbed/MountainCar-v1")
+        model = StateSpaceModel(env.observation_space, env.action_space, ModelConfig()).eval()
+        agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(4), torch.ones(4)),
+                                     env.action_space, PlannerConfig(30, 3, 100))
+        plain, logged = [], []
+        with tempfile.TemporaryDirectory() as folder:
+            for repeat in range(repeats):
+                plain.append(_agent_seconds(env, agent, None, steps, repeat) / steps * 1e3)
+                recorder = RunRecorder(model, ["0", "1"], path=f"{folder}/{repeat}.rrd")
+                logged.append(_agent_seconds(env, agent, recorder, steps, repeat) / steps * 1e3)
+                recorder.close()
+        env.close()
+        name = "run, mountain car K=30 D=3 N=100"
+        rows.append(row(f"{name}, no recording", "ms/step", plain, renderer="n/a", cpu=cpu))
+        rows.append(row(f"{name}, --rrd", "ms/step", logged, renderer="n/a", cpu=cpu))
+        rows.append(row(f"{name}, --rrd overhead", "%",
+                         [(b / a - 1) * 100 for a, b in zip(plain, logged, strict=True)],
+                         renderer="n/a", cpu=cpu))
+        env = gym.make("testbed/RacingDiscrete-v0", obs_mode="pixels", image_size=64)
+        model = StateSpaceModel(env.observation_space, env.action_space,
+                                ModelConfig(state_size=16, hidden_size=128,
+                                            hidden_layers=1)).eval()
+        agent = ActiveInferenceAgent(model, Gaussian(torch.zeros(16), torch.ones(16)),
+                                     env.action_space, PlannerConfig(1, 1, 2, rho=1e-4))
+        with tempfile.TemporaryDirectory() as folder:
+            path = f"{folder}/racing.rrd"
+            recorder = RunRecorder(model, ["forward", "left", "right"], path=path)
+            _agent_seconds(env, agent, recorder, pixel_steps, 0)
+            recorder.close()
+            size = os.path.getsize(path) / 2**20
+        env.close()
+        rows.append(row(f"recording, {pixel_steps}-step racing pixel run 64x64", "MB",
+                         [size], renderer=str(rendering.gl_info()), cpu=cpu))
+    finally:
+        torch.set_num_threads(threads)
+    return rows
