@@ -1,6 +1,7 @@
 """Figures 6 and 7 in numbers: after one observation at x = -0.5, how much more the predicted
 observations spread under a model trained on random start velocities than under one trained
-from rest (issue 7's target: at least 10 times the variance, 1.15 nats more entropy a step).
+from rest (the target set for it: at least 10 times the variance, 1.15 nats more entropy a
+step).
 
 For each model and each draw d, by the steps `testbed run ID --model RUN --from-expert
 --explain --reset-option position=X --seed d` takes (its draws are its own, so the numbers

@@ -1,5 +1,5 @@
-"""The warehouse protocol of issue 7: active inference at several horizons against the random
-agent and the demonstrator, on the same layouts.
+"""The warehouse protocol (the paper's section 3.3): active inference at several horizons
+against the random agent and the demonstrator, on the same layouts.
 
 For each horizon H and each rho the agent plans with K=H, D=1 (the paper's "H = 10, 25 or
 55" with three base policies; the paper gives no rho for this task), its preference the

@@ -46,10 +46,9 @@ def test_every_relative_link_names_a_file_and_a_heading_it_has():
     assert broken == []
 
 
-def test_the_readme_links_its_sections_and_every_docs_page():
-    readme_links = local_links(ROOT / "README.md")
-    assert sum(target == ROOT / "README.md" for target, _ in readme_links) >= 10
-    linked = {target for target, _ in readme_links}
+def test_the_readme_is_a_front_page_that_links_every_docs_page():
+    assert len((ROOT / "README.md").read_text().splitlines()) <= 150
+    linked = {target for target, _ in local_links(ROOT / "README.md")}
     assert sorted(p.name for p in (ROOT / "docs").glob("*.md") if p not in linked) == []
 
 
@@ -63,3 +62,13 @@ def test_the_anchor_follows_githubs_rule():
         "benchmark-this-machine-2-cores-llvmpipe"
     assert github_anchor("The mountain car is physics, not Moore's equations") == \
         "the-mountain-car-is-physics-not-moores-equations"
+
+
+def test_the_environments_page_is_rendered_from_the_docstrings_as_they_are():
+    import runpy
+
+    script = runpy.run_path(str(ROOT / "scripts" / "environment_docs.py"))
+    assert (ROOT / "docs" / "environments.md").read_text() == script["page"]()
+    for section in ("Description", "Action Space", "Observation Space", "Rewards",
+                    "Starting State", "Episode End", "Arguments", "Version History"):
+        assert (ROOT / "docs" / "environments.md").read_text().count(f"### {section}\n") == 3

@@ -45,7 +45,8 @@ def test_the_agent_example_acts_a_whole_episode(small_demo_model, capsys):
     example = example.replace("samples=100", "samples=8")  # the paper's N is slow for a test
     namespace = {}
     exec(example, namespace)
-    assert namespace["done"] and (namespace["terminated"] or namespace["truncated"])
+    outcome = namespace["outcome"]
+    assert outcome.terminated or outcome.truncated  # a whole episode
     assert namespace["agent"].last_plan.G.shape == (2,)  # left and right
     printed = capsys.readouterr().out
-    assert ("reached the flag" in printed) == bool(namespace["info"]["success"])
+    assert ("reached the flag" in printed) == bool(outcome.final_info["success"])
