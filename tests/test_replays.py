@@ -1,5 +1,6 @@
-"""Committed experiment cells act as they did before the restructuring (issue 57): their
-replay lines, run now, take the actions recorded at that commit, episode by episode."""
+"""Committed experiment cells act as they did before the restructuring (commit 5291ff0):
+their replay lines, run now, take the actions recorded at the commit before it (4e9690d),
+episode by episode. Two episodes of each in every run; all 100 with ``pytest -m replay``."""
 
 import json
 import pathlib
@@ -43,7 +44,7 @@ def test_the_first_two_episodes_of_a_cells_replay_act_as_before(cell, tmp_path):
     assert _episodes(summary) == DIGESTS["cells"][cell]["episodes"][:2]
 
 
-@pytest.mark.slow
+@pytest.mark.replay
 @pytest.mark.parametrize("cell", sorted(DIGESTS["cells"]))
 def test_a_cells_whole_replay_acts_as_before(cell, tmp_path):
     summary = _replay(cell, len(DIGESTS["cells"][cell]["episodes"]), tmp_path)

@@ -1,4 +1,5 @@
-"""Looking at runs: videos and plots now; Rerun recordings of real against imagined later.
+"""Looking at runs: Rerun recordings of real against imagined trajectories, planner trees,
+beliefs and scenes (:mod:`viz.recording`, :mod:`viz.scene`), videos and plots.
 
-Only the command line and callbacks import this package; training never does.
+Only the application layer and callbacks passed in import this package; training never does.
 """
