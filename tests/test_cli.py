@@ -208,13 +208,22 @@ def test_bench_training_rows_are_medians_over_repeats_after_a_warm_up(monkeypatc
                                                                  save(*a, **k)))
     # 20 steps: the debug preset on pixels would save at step 10, inside the third window
     rows = learning.training_rows("testbed/MountainCar-v1", 3, presets=("debug",), steps=5)
+    bf16 = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())  # pixels train in bf16 as well
     assert [row["name"].split(", preset")[0] for row in rows] == [
-        "testbed/MountainCar-v1 train state", "testbed/MountainCar-v1 train pixels"]
-    assert [step for step, _ in windows] == [5, 10, 15, 20] * 2  # a warm-up and three repeats
-    for row, first in zip(rows, (0, 4), strict=True):
+        "testbed/MountainCar-v1 train state", "testbed/MountainCar-v1 train pixels",
+        *(["testbed/MountainCar-v1 train pixels"] * 2 if bf16 else [])]
+    runs = 3 if bf16 else 2
+    assert [step for step, _ in windows] == [5, 10, 15, 20] * runs  # a warm-up, three repeats
+    measured = [row for row in rows if row["unit"] == "sequences/s"]
+    for row, first in zip(measured, (0, 4, 8), strict=False):
         timed = [rate for _, rate in windows[first + 1:first + 4]]  # the warm-up left out
         assert row["repeats"] == 3 and row["median"] == statistics.median(timed)
-    assert set(saves) <= {4, 8}  # checkpoints only after a run's last window, never inside one
+    if bf16:
+        assert rows[-1]["name"].endswith("bf16/fp32") and rows[-1]["unit"] == "x"
+        fp32, bf = ([rate for _, rate in windows[first + 1:first + 4]] for first in (4, 8))
+        assert rows[-1]["median"] == statistics.median(
+            a / b for a, b in zip(bf, fp32, strict=True))
+    assert set(saves) <= {4, 8, 12}  # checkpoints only after a run's last window, never inside
 
 
 def test_an_unmeasured_bench_row_is_strict_json_and_shown_as_such():
@@ -746,3 +755,26 @@ def test_every_example_in_the_help_is_a_command_that_parses():
     for command in filter(None, (c.strip() for c in commands)):
         assert "\\" not in command
         cli.parse(shlex.split(command))  # exits on a flag that does not exist
+
+
+def test_a_precision_the_cpu_lacks_is_refused_by_train_and_run_before_any_work(
+        tmp_path, capsys, monkeypatch):
+    import torch
+
+    data, run = _debug_run(tmp_path, "pixels", 2, 12)
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    assert main(["run", "testbed/MountainCar-v1", "--model", str(run), "--episodes", "1",
+                 "--K", "2", "--D", "1", "--N", "2", "--precision", "bf16",
+                 "--out", str(tmp_path / "acted")]) == 2
+    assert "no AVX-512 BF16 or AMX" in capsys.readouterr().err
+    assert not (tmp_path / "acted").exists()
+    assert main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+                 str(tmp_path / "again"), "--preset", "debug", "--precision", "bf16",
+                 "--rrd", str(tmp_path / "train.rrd")]) == 2
+    assert "use --precision fp32" in capsys.readouterr().err
+    assert not (tmp_path / "again").exists() and not list(tmp_path.glob("train*.rrd"))
+    with pytest.raises(SystemExit) as exited:  # argparse's own refusal of a value
+        main(["train", "testbed/MountainCar-v1", "--data", str(data), "--out",
+              str(tmp_path / "again"), "--precision", "fp16"])
+    assert exited.value.code == 2
+    assert "argument --precision: invalid choice: 'fp16'" in capsys.readouterr().err

@@ -62,3 +62,35 @@ def forked_rng(device):
 
     device = torch.device(device)
     return torch.random.fork_rng(devices=[device] if device.type == "cuda" else [])
+
+
+def check_precision(precision: str, device) -> None:
+    """Refuse, before any work, a training precision ``device`` cannot run fast: bf16 needs
+    a CPU with AVX-512 BF16 or AMX (oneDNN's bf16 kernels), or a GPU with bf16 support."""
+    import torch
+
+    if precision == "fp32":
+        return
+    if precision != "bf16":
+        raise ValueError(f"precision must be fp32 or bf16, got {precision!r}")
+    device = torch.device(device)
+    if device.type == "cuda":
+        if not torch.cuda.is_bf16_supported():
+            raise ValueError(f"precision bf16: {torch.cuda.get_device_name(device)} has no "
+                             "bfloat16 support; use --precision fp32")
+    elif not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        raise ValueError(f"precision bf16: this CPU ({torch.backends.cpu.get_cpu_capability()}) "
+                         "has no AVX-512 BF16 or AMX, so bfloat16 would be emulated and slower "
+                         "than float32; use --precision fp32")
+
+
+def autocast(precision: str, device):
+    """The context the forward pass runs in: ``torch.autocast`` to bfloat16 for bf16 (matrix
+    products and convolutions; the densities stay float32, see ``Gaussian``), else none."""
+    import contextlib
+
+    import torch
+
+    if precision == "fp32":
+        return contextlib.nullcontext()
+    return torch.autocast(torch.device(device).type, dtype=torch.bfloat16)

@@ -78,6 +78,14 @@ class Gaussian:
     mean: torch.Tensor
     std: torch.Tensor
 
+    def __post_init__(self):
+        # under bf16 autocast the networks answer in bfloat16; densities, KL and entropies
+        # sum thousands of pixels, so they are computed in float32
+        if self.mean.dtype == torch.bfloat16:
+            self.mean = self.mean.float()
+        if self.std.dtype == torch.bfloat16:
+            self.std = self.std.float()
+
     def sample(self, generator: torch.Generator | None = None) -> torch.Tensor:
         """One reparameterised draw, from ``generator`` if given (else torch's global one); a
         CPU generator draws for a GPU distribution too."""
@@ -158,7 +166,8 @@ class ConvEncoder(nn.Module):
         self.features = previous * side * side
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
-        return self.net(images).flatten(1)
+        # channels-last: oneDNN's 3x3 convolutions run about 3 times faster in it on a CPU
+        return self.net(images.contiguous(memory_format=torch.channels_last)).flatten(1)
 
 
 class ConvDecoder(nn.Module):
@@ -184,11 +193,14 @@ class ConvDecoder(nn.Module):
 
     def forward(self, states: torch.Tensor) -> torch.Tensor:
         x = F.leaky_relu(self.linear(states)).view(-1, self.base_channels, 8, 8)
+        # channels-last inside (2.5 to 3 times faster convolutions on a CPU, the same sums up
+        # to rounding); the image leaves in the usual layout, for the reductions after it
+        x = x.contiguous(memory_format=torch.channels_last)
         for index, conv in enumerate(self.convs):
             x = F.leaky_relu(conv(x))
             if index < self.doublings:
                 x = F.interpolate(x, scale_factor=2, mode="nearest")
-        return self.output(x)
+        return self.output(x).contiguous()
 
 
 class StateSpaceModel(nn.Module):

@@ -27,6 +27,7 @@ import math
 
 import torch
 
+from training.devices import autocast, check_precision
 from training.model import Gaussian, kl_divergence
 
 LOG_2PI_E = math.log(2 * math.pi * math.e)
@@ -58,6 +59,9 @@ class PlannerConfig:
                                           "floor of the decoded pixels' variance")
     state_variance_floor: float = _option(1e-6, "--state-variance-floor",
                                           "floor of the imagined states' variance")
+    precision: str = _option("fp32", "--precision", "fp32 (exact), or bf16: the pixel "
+                             "decodes of the ambiguity in bfloat16 (the statistics in float32); "
+                             "a CPU with AVX-512 BF16 or AMX", choices=("fp32", "bf16"))
 
     def validate(self) -> None:
         for name, letter in (("horizon", "K"), ("depth", "D"), ("samples", "N")):  # the paper's
@@ -72,6 +76,8 @@ class PlannerConfig:
             raise ValueError(f"ambiguity must be 'sample' or 'expected', got {self.ambiguity!r}")
         if self.selection not in ("argmin", "sample"):
             raise ValueError(f"selection must be 'argmin' or 'sample', got {self.selection!r}")
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
 
 
 @dataclasses.dataclass
@@ -144,6 +150,15 @@ def _sample_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
     return Gaussian(mean, variance.sqrt())
 
 
+def _image_statistics(samples: torch.Tensor, floor: float) -> Gaussian:
+    """:func:`_sample_statistics` of decoded images (B, N, 3, H, W), in two passes of
+    elementwise arithmetic: torch's ``var`` over the short sample dimension of such a tensor
+    took two thirds of a racing decision. The same values up to float rounding."""
+    mean = samples.mean(1)
+    variance = (samples - mean[:, None]).square().mean(1) + floor
+    return Gaussian(mean, variance.sqrt())
+
+
 def _rollout(model, states: torch.Tensor, actions: torch.Tensor, steps: int,
              generator: torch.Generator | None = None) -> torch.Tensor:
     """(steps, B, S) transition samples, each action held: only this part is sequential.
@@ -198,6 +213,7 @@ class Planner:
     ):
         self.config = config = config or PlannerConfig()
         config.validate()
+        check_precision(config.precision, model_device(model))
         if policies.ndim != 2 or len(policies) < 1:
             raise ValueError(
                 f"policies must be a (P, action_size) tensor, got {tuple(policies.shape)}"
@@ -311,7 +327,8 @@ class Planner:
         """Per-branch ambiguity (before 1/rho), the mean predicted observation and the
         predicted observations' variance (mean over dimensions)."""
         config, model = self.config, self.model
-        likelihood = model.likelihood(flat_states)
+        with autocast(config.precision, self.device):  # the statistics below in float32
+            likelihood = model.likelihood(flat_states)
         shape = (branches, config.samples, *likelihood.mean.shape[1:])
         means = likelihood.mean.reshape(shape)
         if config.ambiguity == "expected":
@@ -319,7 +336,7 @@ class Planner:
             variance = (likelihood.std**2).reshape(branches, config.samples, -1).mean((1, 2))
             return entropy.mean(1), means.mean(1), variance
         if getattr(model, "is_image", False):
-            spread = _sample_statistics(means, config.pixel_variance_floor)
+            spread = _image_statistics(means, config.pixel_variance_floor)
         else:
             noise = standard_normal(likelihood.std.shape, self.generator, self.device)
             observed = (likelihood.mean + likelihood.std * noise).reshape(shape)

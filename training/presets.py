@@ -21,6 +21,8 @@ VECTOR, PIXELS, WAREHOUSE_PIXELS = "vector", "pixels", "warehouse-pixels"
 
 #: TrainConfig.lr_schedule's values: a constant rate, or cosine annealing to 0 over the steps
 LR_SCHEDULES = ("constant", "cosine")
+#: TrainConfig.precision's values: float32 throughout, or the networks' products in bfloat16
+PRECISIONS = ("fp32", "bf16")
 
 #: preset -> observation kind -> (ModelConfig overrides, TrainConfig overrides)
 PRESETS: dict[str, dict[str, tuple[dict, dict]]] = {

@@ -23,7 +23,7 @@ import torch
 from testbed import atomic, datasets
 from testbed.faults import fault_point
 from training.data import SequenceDataset, dataset_fingerprint
-from training.devices import resolve_device
+from training.devices import autocast, check_precision, resolve_device
 from training.model import (
     LossOptions,
     ModelConfig,
@@ -31,7 +31,7 @@ from training.model import (
     check_observation_space,
     free_energy,
 )
-from training.presets import LR_SCHEDULES, PIXELS, PRESETS, VECTOR, WAREHOUSE_PIXELS
+from training.presets import LR_SCHEDULES, PIXELS, PRECISIONS, PRESETS, VECTOR, WAREHOUSE_PIXELS
 
 CHECKPOINT = "checkpoint.pt"
 METRICS = "metrics.jsonl"
@@ -84,6 +84,10 @@ class TrainConfig:
                                           "most MAX (beyond the paper; 0: off); metrics.jsonl "
                                           "logs the norm before clipping as grad_norm",
                                      metavar="MAX", minimum=0)
+    precision: str = _setting("fp32", "fp32, or bf16: the networks' matrix products and "
+                                      "convolutions in bfloat16 under torch.autocast, the "
+                                      "densities and losses in float32 (a CPU with AVX-512 "
+                                      "BF16 or AMX, or a GPU with bf16)", choices=PRECISIONS)
 
     def __post_init__(self):
         self.validate()
@@ -104,6 +108,9 @@ class TrainConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(PRECISIONS)}, "
+                             f"got {self.precision!r}")
         if self.lr_schedule not in LR_SCHEDULES:
             raise ValueError(f"lr_schedule must be one of {', '.join(LR_SCHEDULES)}, "
                              f"got {self.lr_schedule!r}")
@@ -242,6 +249,7 @@ def train(
     ``device`` is a :mod:`training.devices` name (default ``auto``)."""
     train_config.validate()
     device = resolve_device(device)
+    check_precision(train_config.precision, device)
     run_dir = pathlib.Path(run_dir)
     checkpoint_path = run_dir / CHECKPOINT
     if checkpoint_path.exists() and not resume:
@@ -337,7 +345,9 @@ def train(
         batch = _batch(dataset, indices, device)
         for group in optimiser.param_groups:
             group["lr"] = train_config.learning_rate_at(step)
-        losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"], options)
+        with autocast(train_config.precision, device):
+            losses = free_energy(model, batch["observations"], batch["actions"], batch["mask"],
+                                 options)
         optimiser.zero_grad(set_to_none=True)
         losses["loss"].backward()
         # the norm before any clipping, for the log; a bound of inf scales by exactly 1

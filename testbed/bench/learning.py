@@ -4,6 +4,7 @@ the cost and size of Rerun recordings."""
 from __future__ import annotations
 
 import copy
+import dataclasses
 import functools
 import os
 import pathlib
@@ -33,11 +34,8 @@ def training_rows(env_id: str, repeats: int, presets=("paper", "cpu", "debug"),
                   steps: int = 5) -> list[dict]:
     """Training sequences/s per preset, on small state and pixel datasets of ``env_id``:
     ``repeats`` windows of ``steps`` optimiser steps (one for the paper preset on pixels)
-    after a first window, which warms up, is left out.
-
-    Part of the command-line layer: it composes datasets and training, importing the
-    latter lazily.
-    """
+    after a first window, which warms up, is left out. Pixels train in float32 and, where
+    the CPU has bfloat16 kernels, in bf16 as well, with the ratio of the two."""
     rows = []
     with tempfile.TemporaryDirectory() as folder:
         for mode in ("state", "pixels"):
@@ -46,21 +44,38 @@ def training_rows(env_id: str, repeats: int, presets=("paper", "cpu", "debug"),
                 env_id, 4, "switching", 0, env_kwargs={"obs_mode": mode}))
             space = datasets.open_dataset(data).observation_space
             for name in presets:
-                model_config, train_config = trainer.preset(name, space)
-                window = 1 if (name == "paper" and mode == "pixels") else steps
-                train_config.steps, train_config.log_every = window * (repeats + 1), window
-                # saves only after the last window: a checkpoint is not a training step
-                train_config.checkpoint_every = train_config.steps
-                train_config.snapshot_every = 0
-                rates: list[float] = []
-                trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}", model_config,
-                              train_config, cache_root=pathlib.Path(folder) / "cache",
-                              logger=functools.partial(_keep_rate, rates))
-                rows.append(row(f"{env_id} train {mode}, preset {name} "
-                                 f"({train_config.batch_size}x{train_config.sequence_length})",
-                                 "sequences/s", rates[1:], renderer="n/a",
-                                 cpu=f"torch threads {torch_threads()}"))
+                rates = {}
+                for precision in _precisions(mode):
+                    model_config, train_config = trainer.preset(name, space)
+                    window = 1 if (name == "paper" and mode == "pixels") else steps
+                    train_config = dataclasses.replace(
+                        train_config, steps=window * (repeats + 1), log_every=window,
+                        # saves only after the last window: a checkpoint is not a training step
+                        checkpoint_every=window * (repeats + 1), snapshot_every=0,
+                        precision=precision)
+                    rates[precision] = []
+                    trainer.train(data, pathlib.Path(folder) / f"run-{mode}-{name}-{precision}",
+                                  model_config, train_config,
+                                  cache_root=pathlib.Path(folder) / "cache",
+                                  logger=functools.partial(_keep_rate, rates[precision]))
+                    rates[precision] = rates[precision][1:]
+                    shown = "" if precision == "fp32" else f", {precision}"
+                    rows.append(row(f"{env_id} train {mode}, preset {name} "
+                                    f"({train_config.batch_size}x{train_config.sequence_length})"
+                                    f"{shown}", "sequences/s", rates[precision], renderer="n/a",
+                                    cpu=f"torch threads {torch_threads()}"))
+                if "bf16" in rates:
+                    rows.append(ratio_row(f"{env_id} train {mode}, preset {name}, bf16/fp32",
+                                          rates["bf16"], rates["fp32"], renderer="n/a",
+                                          cpu=f"torch threads {torch_threads()}"))
     return rows
+
+
+def _precisions(mode: str) -> tuple[str, ...]:
+    """fp32, and bf16 for pixels where the CPU runs it natively."""
+    if mode == "pixels" and torch.ops.mkldnn._is_mkldnn_bf16_supported():
+        return ("fp32", "bf16")
+    return ("fp32",)
 
 
 def _decision_ms(plan, repeats: int, decisions: int) -> list[float]:
@@ -136,12 +151,38 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             belief = torch.randn(2, 16)
             racing = _decision_ms(lambda: planner.plan(belief), repeats, 2)
             rows.append(row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
-                             renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
+                            renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
+            rows += _racing_precision_rows(repeats, cpu)
             if torch.cuda.is_available():
                 rows += _gpu_planner_rows(model, pixels, repeats,
                                           functools.partial(planner.plan, belief), cpu)
     finally:
         torch.set_num_threads(threads)
+    return rows
+
+
+def _racing_precision_rows(repeats: int, cpu: str) -> list[dict]:
+    """A racing decision with the ``cpu`` preset's model, its decodes in float32 and, where
+    the CPU has bfloat16 kernels, in bf16 (``testbed run --precision bf16``), interleaved."""
+    space = gym.spaces.Box(0, 255, (96, 96, 3), np.uint8)
+    model_config, _ = trainer.preset("cpu", space, "testbed/RacingDiscrete-v0")
+    model = StateSpaceModel(space, gym.spaces.Discrete(3), model_config).eval()
+    preference = Gaussian(torch.zeros(model.state_dim), torch.ones(model.state_dim))
+    belief = torch.randn(2, model.state_dim)
+    precisions = ("fp32", "bf16") if torch.ops.mkldnn._is_mkldnn_bf16_supported() else ("fp32",)
+    planners = {precision: Planner(model, discrete_policies(3), preference, PlannerConfig(
+        horizon=10, depth=2, samples=2, rho=1e-4, precision=precision))
+        for precision in precisions}
+    samples = {precision: [] for precision in precisions}
+    for _ in range(repeats):
+        for precision, planner in planners.items():
+            samples[precision] += _decision_ms(lambda planner=planner: planner.plan(belief), 1, 3)
+    name = "decision, racing K=10 D=2 N=2 P=3, cpu preset"
+    rows = [row(f"{name}, {precision}", "ms", values, renderer="n/a (cpu-preset decoder)",
+                cpu=cpu) for precision, values in samples.items()]
+    if "bf16" in samples:
+        rows.append(ratio_row(f"{name}, fp32/bf16", samples["fp32"], samples["bf16"],
+                              renderer="n/a", cpu=cpu))
     return rows
 
 

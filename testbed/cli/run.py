@@ -21,7 +21,7 @@ from testbed.cli import CommandError, arguments, config_flags
 from testbed.episodes import ActionFingerprint, record_demonstration, run_episode
 from training import agent as agents
 from training import planner as planning
-from training.devices import describe_device
+from training.devices import check_precision, describe_device
 from training.runs import RunFolderError, read_run
 from training.trainer import CheckpointError, load_model
 from viz.plots import policy_bars
@@ -92,12 +92,14 @@ def add_parsers(commands) -> None:
     sub.set_defaults(run=run)
 
 
-def planner_config(args) -> planning.PlannerConfig:
-    """The planner's defaults with the flags the user gave, checked."""
+def planner_config(args, device) -> planning.PlannerConfig:
+    """The planner's defaults with the flags the user gave, checked (a precision included:
+    bf16 on a CPU without bfloat16 kernels is refused here, before any work)."""
     config = planning.PlannerConfig(**config_flags.given(args, planning.PlannerConfig,
                                                           prefix="planner"))
     try:
         config.validate()
+        check_precision(config.precision, device)
     except ValueError as error:
         raise CommandError(str(error)) from error
     return config
@@ -106,7 +108,7 @@ def planner_config(args) -> planning.PlannerConfig:
 def run(args) -> dict:
     env_id = arguments.check_env_id(args.env_id)
     device = arguments.device(args.device)
-    config = planner_config(args)
+    config = planner_config(args, device)
     try:
         trained = read_run(args.model)
         env_kwargs = trained.env_kwargs()

@@ -13,6 +13,7 @@ from testbed import datasets
 from testbed.cli import CommandError, arguments, config_flags
 from training import trainer
 from training.data import SequenceDataset
+from training.devices import check_precision
 from training.model import ModelConfig
 from training.presets import PRESETS
 from viz.plots import training_curves
@@ -77,6 +78,10 @@ def run(args) -> None:
                            "stopped?); a resumed run records from its checkpoint's step on and "
                            "would replace it: give --rrd another name")
     model_config, train_config = configs(args, space, env_id)
+    try:  # before the recording starts
+        check_precision(train_config.precision, device)
+    except ValueError as error:
+        raise CommandError(str(error)) from error
     recorder = None
     if args.rrd:
         sequences = SequenceDataset(args.data, train_config.sequence_length)

@@ -468,3 +468,41 @@ def test_evaluating_a_model_is_seeded_and_keeps_the_callers_random_state(vector_
     assert two["episodes"] == {"probe_fit": 1, "held_out": 1}  # round(2 * 0.8) would hold none
     with pytest.raises(ValueError, match="in \\(0, 1\\); got 0"):
         evaluate(tmp_path / "run", vector_dataset, held_out=0)
+
+
+def _bf16_capable() -> bool:
+    return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+
+
+@pytest.mark.skipif(not _bf16_capable(), reason="needs a CPU with AVX-512 BF16 or AMX")
+def test_bf16_training_tracks_fp32_on_pixels_and_is_recorded_in_the_run(image_dataset, tmp_path):
+    """bf16 autocast: the same losses as float32 to within a few percent along a run (the
+    densities are summed in float32), and the run folder says which precision trained it."""
+    model_config, config = preset("debug", gym.spaces.Box(0, 255, (16, 16, 3), np.uint8))
+    config = dataclasses.replace(config, steps=30, log_every=5)
+    curves = {}
+    for precision in ("fp32", "bf16"):
+        run = tmp_path / precision
+        train(image_dataset, run, model_config, dataclasses.replace(config, precision=precision),
+              cache_root=tmp_path / "cache")
+        curves[precision] = [json.loads(line)["loss"]
+                             for line in (run / "metrics.jsonl").read_text().splitlines()]
+        saved = json.loads((run / "config.json").read_text())["train"]
+        assert saved["precision"] == precision
+    fp32, bf16 = np.array(curves["fp32"]), np.array(curves["bf16"])
+    assert np.all(np.isfinite(bf16)) and bf16[-1] < bf16[0]  # it learns
+    assert np.all(np.abs(bf16 - fp32) <= 0.05 * np.abs(fp32)), (fp32, bf16)
+
+
+def test_a_precision_the_device_cannot_run_is_refused_before_any_work(monkeypatch, tmp_path):
+    from training import devices
+
+    with pytest.raises(ValueError, match="precision must be one of fp32, bf16"):
+        TrainConfig(precision="fp16")
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    with pytest.raises(ValueError, match="no AVX-512 BF16 or AMX.*use --precision fp32"):
+        devices.check_precision("bf16", "cpu")
+    with pytest.raises(ValueError, match="no AVX-512 BF16"):
+        train(tmp_path / "no-data", tmp_path / "run", ModelConfig(),
+              TrainConfig(precision="bf16"))
+    assert not (tmp_path / "run").exists()

@@ -377,3 +377,70 @@ def test_the_rho_sweep_shows_where_the_ambiguity_takes_over_the_choice():
     assert choices["rho=0.5"] == "up (the given rho)"
     assert choices["rho=5"] == choices["rho=50"] == choices["risk alone"] == "up"
     assert line in explain(plan, ["up", "down"]).splitlines()
+
+
+def _recorded_beliefs(model, dataset, samples: int) -> list[torch.Tensor]:
+    """The filter's belief (``samples`` posterior draws) at every step of every episode: the
+    decisions an agent acting along these episodes would plan from."""
+    import numpy as np
+
+    from testbed.datasets import open_dataset
+    from training.data import action_vectors
+
+    beliefs = []
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for episode in open_dataset(dataset).iterate_episodes():
+            observations = torch.as_tensor(episode.observations)[None].expand(samples, -1, -1,
+                                                                               -1, -1)
+            actions = torch.as_tensor(action_vectors(np.asarray(episode.actions),
+                                                     model.action_space))
+            previous = torch.cat([torch.zeros(1, model.action_size), actions])[None]
+            states = model.observe(observations, previous.expand(samples, -1, -1))["states"]
+            beliefs += list(states.transpose(0, 1))  # (T, samples, S)
+    return beliefs
+
+
+class _ConstantAmbiguity(Planner):
+    """A stub that skips the decodes: every branch gets the same ambiguity."""
+
+    def _ambiguity(self, flat_states, branches):
+        entropy, means, variance = super()._ambiguity(flat_states[:self.config.samples], 1)
+        return (entropy.expand(branches), means.expand(branches, *means.shape[1:]),
+                variance.expand(branches))
+
+
+@pytest.mark.skipif(not torch.ops.mkldnn._is_mkldnn_bf16_supported(),
+                    reason="needs a CPU with AVX-512 BF16 or AMX")
+def test_bf16_decodes_choose_the_exact_policy_on_a_recorded_run(image_dataset, tmp_path):
+    """The bf16 ambiguity picks the policy exact eq. 10 picks on >= 95% of the decisions along
+    the recorded episodes, at rho=1e-4 (the ambiguity decides) and rho=1; a planner whose
+    ambiguity is a constant does not, so the check can fail."""
+    import gymnasium as gym
+    import numpy as np
+
+    from training.trainer import load_model, preset, train
+
+    space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
+    model_config, config = preset("debug", space)
+    train(image_dataset, tmp_path / "run", model_config, config, cache_root=tmp_path / "cache")
+    model = load_model(tmp_path / "run", space, gym.spaces.Discrete(2))
+    beliefs = _recorded_beliefs(model, image_dataset, samples=2)
+    preference = Gaussian(beliefs[0].mean(0), torch.ones(model.state_dim))
+    agreement = {}
+    for rho in (1e-4, 1.0):
+        settings = dict(horizon=5, depth=2, samples=2, rho=rho)
+        chosen = {}
+        for name, kind, precision in (("exact", Planner, "fp32"), ("bf16", Planner, "bf16"),
+                                      ("constant", _ConstantAmbiguity, "fp32")):
+            planner = kind(model, discrete_policies(2), preference,
+                           PlannerConfig(**settings, precision=precision))
+            chosen[name] = []
+            for index, belief in enumerate(beliefs):
+                planner.generator = torch.Generator().manual_seed(index)  # the same noise
+                chosen[name].append(planner.plan(belief).action_index)
+        agreement[rho] = {name: float(np.mean(np.equal(chosen[name], chosen["exact"])))
+                          for name in ("bf16", "constant")}
+    assert len(beliefs) >= 40
+    assert all(scores["bf16"] >= 0.95 for scores in agreement.values()), agreement
+    assert agreement[1e-4]["constant"] < 0.95, agreement
