@@ -8,6 +8,8 @@ import dataclasses
 
 import gymnasium as gym
 
+import tasks  # noqa: F401  (registers the ids make_env makes)
+
 TASKS = {"mountain-car": "testbed/MountainCar-v1", "racing": "testbed/RacingDiscrete-v0"}
 
 
