@@ -24,13 +24,8 @@ from testbed import atomic, datasets
 from testbed.faults import fault_point
 from training.data import SequenceDataset, dataset_fingerprint
 from training.devices import autocast, check_precision, resolve_device
-from training.model import (
-    LossOptions,
-    ModelConfig,
-    StateSpaceModel,
-    check_observation_space,
-    free_energy,
-)
+from training.loss import LossOptions, free_energy
+from training.model import ModelConfig, StateSpaceModel, check_observation_space
 from training.presets import LR_SCHEDULES, PIXELS, PRECISIONS, PRESETS, VECTOR, WAREHOUSE_PIXELS
 
 CHECKPOINT = "checkpoint.pt"

@@ -12,7 +12,8 @@ import torch
 from torch import distributions as D
 
 from training.data import SequenceDataset
-from training.model import Gaussian, ModelConfig, StateSpaceModel, free_energy, kl_divergence
+from training.loss import free_energy
+from training.model import Gaussian, ModelConfig, StateSpaceModel, kl_divergence
 from training.trainer import CheckpointError, TrainConfig, load_model, preset, train
 
 
@@ -234,7 +235,7 @@ def test_a_head_read_straight_from_the_lstm_takes_its_width(tmp_path):
 
 
 def test_overshooting_scores_each_start_rolled_open_loop_with_the_recorded_actions():
-    from training.model import LossOptions, open_loop_nll
+    from training.loss import LossOptions, open_loop_nll
 
     torch.manual_seed(0)
     model = StateSpaceModel(gym.spaces.Box(-1, 1, (2,)), gym.spaces.Discrete(3),
