@@ -194,7 +194,7 @@ def test_same_seed_same_bytes_in_separate_processes():
     assert runs[0].stdout == runs[1].stdout and len(runs[0].stdout.splitlines()) >= 8
 
 
-@pytest.mark.slow
+@pytest.mark.timing
 def test_a_long_agent_run_does_not_slow_down():
     import time
 
