@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Sets up everything the project needs, from a bare Debian with Python 3.11:
 # the system libraries for headless EGL rendering, a virtual environment in .venv,
-# torch==2.13.0 (the CPU build) first, then the package with its dev extra.
+# torch==2.13.0 (the CPU build) first, then the package with its dev extra, the simulation
+# stack pinned by constraints.txt.
 # Safe to run again: it skips what is already done.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -37,13 +38,14 @@ if [ -n "$missing" ]; then
 fi
 
 stamp="$VENV/.aif-testbed-installed"
-digest=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+digest=$(cat pyproject.toml constraints.txt scripts/setup.sh | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$digest" ]; then exit 0; fi
 
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check --upgrade pip
 # The pinned CPU build must come first: an unpinned torch pulls several GB of CUDA.
 "$VENV/bin/python" -m pip install -q --disable-pip-version-check torch==2.13.0
-"$VENV/bin/python" -m pip install -q --disable-pip-version-check -e ".[dev]"
+# constraints.txt pins the simulation stack the committed results were acted with
+"$VENV/bin/python" -m pip install -q --disable-pip-version-check -c constraints.txt -e ".[dev]"
 echo "$digest" > "$stamp"
 echo "set up $VENV"

@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from testbed.cli import main
+from testbed.experiments.provenance import simulation_stack
 
 
 class EndsAfter(gym.Env):
@@ -155,7 +156,8 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             compared = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
             assert {k: chose[k] for k in compared} == {k: fixed[k] for k in compared}
             assert chose["evaluation_from"] == {  # so it was not acted again
-                "cell": f"{same}-1ep-seed1", "commit": fixed["provenance"]["commit"]}
+                "cell": f"{same}-1ep-seed1", "commit": fixed["provenance"]["commit"],
+                "stack": simulation_stack(fixed["provenance"])}  # acted with, so replayed with
             cell = Cell("mountain-car", "active-inference-plus-select", 1, 1)
             model = kept_source_model(out, cell, PROTOCOLS["mountain-car", "smoke"])
             known = model["evaluations"][f"K={selection['horizon']} rho=0.1"]
@@ -168,6 +170,14 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
             assert "evaluation_from" not in acted
             assert {k: acted[k] for k in compared} == {k: fixed[k] for k in compared}
             assert acted["model_sha256"] == fixed["model_sha256"]  # of the bytes it planned with
+            # nor one acted with another MuJoCo (4.1.0 and 4.2.0 act otherwise on some starts)
+            older = {h: {**e, "stack": {**e["stack"], "mujoco": "4.1.0"}}
+                     for h, e in model["evaluations"].items()}
+            acted = compute_cell(cell, PROTOCOLS["mountain-car", "smoke"],
+                                 {**model, "evaluations": older})
+            assert "evaluation_from" not in acted
+            smoke = PROTOCOLS["mountain-car", "smoke"]
+            assert len(acted["episode_actions_sha256"]) == smoke.evaluation_episodes
 
     # choosing rho too: at the paper's rho its starts act as the select arm's did
     assert main([*base, "--agents", "active-inference-plus-select-rho"]) == 0
@@ -185,7 +195,8 @@ def test_arms_that_plan_with_another_arms_kept_models_do_not_train_again(
         # the select arm acted those starts: copied, not acted again; rho=1 was acted
         assert selection["scores_from"] == {
             f"K={horizon} rho=0.1": {"cell": f"active-inference-plus-select-1ep-seed{seed}",
-                                     "commit": select["provenance"]["commit"]}
+                                     "commit": select["provenance"]["commit"],
+                                     "stack": simulation_stack(select["provenance"])}
             for horizon in (3, 4)}
         if seed == 1:  # acting them again takes the same actions as the copied scores say
             cell = Cell("mountain-car", "active-inference-plus-select-rho", 1, 1)

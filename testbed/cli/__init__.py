@@ -42,6 +42,7 @@ COMMANDS = {
     "evaluate-model": ("evaluate_model", "reconstruction, open-loop error, probes"),
     "run": ("run", "act by active inference with a trained model"),
     "experiment": ("experiment", "the sample-efficiency experiment (figure 8)"),
+    "replay": ("replay", "act as a stored experiment cell did and check its action digest"),
     "viz": ("viz", "open a Rerun recording"),
     "demo": ("demo", "the main job: generate, train, prefer, act (mountain car, a few CPU "
                      "minutes)"),

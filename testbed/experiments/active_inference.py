@@ -15,7 +15,12 @@ import torch
 import tasks  # noqa: F401  (registers the ids)
 from testbed import datasets, generation
 from testbed.episodes import record_demonstration
-from testbed.experiments.evaluation import EVALUATION_SCORES, SELECTION_SEED, evaluate
+from testbed.experiments.evaluation import (
+    EPISODE_DIGESTS,
+    EVALUATION_SCORES,
+    SELECTION_SEED,
+    evaluate,
+)
 from testbed.experiments.kept_models import PREFERENCE, model_fingerprint, pack_model, unpack_model
 from testbed.experiments.protocols import (
     TASKS,
@@ -28,6 +33,7 @@ from testbed.experiments.protocols import (
     silent,
     tree_key,
 )
+from testbed.experiments.provenance import stack_differences
 from testbed.experiments.wording import duration_text, episodes_text
 from training import agent as agents
 from training import evaluation, trainer
@@ -65,9 +71,12 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
             PlannerConfig(**{**arm.planner, "horizon": horizon, "rho": rho}), seed=cell.seed,
             metric=metric, device=device)
 
-    def acted_here(known: dict) -> dict:  # another device type's rounding may act otherwise
+    def acted_here(known: dict) -> dict:
+        """Scores acted on this device type with this simulation stack: another's rounding
+        may act otherwise (MuJoCo 4.1.0 and 4.2.0 do, on some starts)."""
         return {tree: scores for tree, scores in known.items()
-                if scores.get("device", "cpu") == torch.device(device).type}
+                if scores.get("device", "cpu") == torch.device(device).type
+                and not stack_differences(scores.get("stack", {}))}
 
     selection = (_choose_tree(env, planning_with, arm, say,
                               acted_here((reused or {}).get("selections", {})))
@@ -79,8 +88,9 @@ def run_active_inference(cell: Cell, protocol: Protocol, work: pathlib.Path,
     if known:
         say(f"{tree_key(horizon, rho)}: {known['cell']} evaluated this model so (same "
             "preference, starts and agent seed), so its scores are this cell's")
-        scores = {**{key: known[key] for key in EVALUATION_SCORES},
-                  "evaluation_from": {key: known[key] for key in ("cell", "commit")}}
+        scores = {**{key: known[key] for key in (*EVALUATION_SCORES, EPISODE_DIGESTS)
+                     if key in known},
+                  "evaluation_from": {key: known[key] for key in ("cell", "commit", "stack")}}
     else:
         say(f"evaluating {protocol.evaluation_episodes} episodes (K={horizon}, "
             f"D={arm.planner['depth']}, N={arm.planner['samples']}, rho={rho:g})")
@@ -120,8 +130,9 @@ def _choose_tree(env, planning_with, arm: ActiveInferenceArm, say=silent,
     for tree in trees:
         if tree_key(*tree) in known:
             origin = known[tree_key(*tree)]
-            scores[tree] = {key: origin[key] for key in EVALUATION_SCORES}
-            copied[tree] = {key: origin[key] for key in ("cell", "commit")}
+            scores[tree] = {key: origin[key] for key in (*EVALUATION_SCORES, EPISODE_DIGESTS)
+                            if key in origin}
+            copied[tree] = {key: origin[key] for key in ("cell", "commit", "stack")}
             say(f"{named(tree)}: {origin['cell']} acted these starts with this model so")
             continue
         agent = planning_with(*tree)

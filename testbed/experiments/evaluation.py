@@ -22,6 +22,8 @@ SELECTION_SEED = 2_000_000  # and episode i of choosing a horizon with SELECTION
 #: from the end of one episode into the start of the next (DQN cells were unaffected)
 EVALUATION_PROTOCOL = 2
 EVALUATION_SCORES = ("success_rate", "mean_return", "mean_steps", "actions_sha256")
+#: stored beside them since 2026-12-25 (older cells have none)
+EPISODE_DIGESTS = "episode_actions_sha256"
 
 
 def evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
@@ -29,15 +31,19 @@ def evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
     """The shared protocol: ``episodes`` episodes on fixed seeds, deterministic actions;
     ``reset`` (an agent's, if it keeps a belief) runs before each episode's first action.
     ``say`` (a callable, optional) hears how far it is every tenth of the episodes.
-    ``actions_sha256`` fingerprints every action taken: a rerun acted the same if it matches."""
-    successes, returns, steps = [], [], []
+    ``actions_sha256`` fingerprints every action taken: a rerun acted the same if it matches;
+    ``episode_actions_sha256`` each episode's, so that a replay finds the first that differs."""
+    successes, returns, steps, digests = [], [], [], []
     taken = ActionFingerprint()
     started, every = time.perf_counter(), max(1, episodes // 10)
     for index in range(episodes):
+        own = ActionFingerprint()
         outcome = run_episode(
             env, act, seed=base_seed + index,
             on_reset=None if reset is None else lambda observation, info: reset(),
-            before_step=lambda step, observation, action: taken.add(action))
+            before_step=lambda step, observation, action, own=own: (taken.add(action),
+                                                                    own.add(action)))
+        digests.append(own.hexdigest())
         successes.append(outcome.success)
         returns.append(outcome.total_reward)
         steps.append(outcome.steps)
@@ -45,7 +51,8 @@ def evaluate(env, act, episodes: int, base_seed: int = EVALUATION_SEED,
             say(_evaluation_progress(index + 1, episodes, np.mean(successes),
                                      time.perf_counter() - started))
     return {"success_rate": float(np.mean(successes)), "mean_return": float(np.mean(returns)),
-            "mean_steps": float(np.mean(steps)), "actions_sha256": taken.hexdigest()}
+            "mean_steps": float(np.mean(steps)), "actions_sha256": taken.hexdigest(),
+            "episode_actions_sha256": digests}
 
 
 def _evaluation_progress(done: int, episodes: int, success: float, seconds: float) -> str:

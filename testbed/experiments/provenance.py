@@ -13,6 +13,7 @@ import subprocess
 
 import gymnasium as gym
 import mujoco
+import numpy
 import torch
 
 import testbed
@@ -25,13 +26,33 @@ from training.planner import PlannerConfig
 SOURCE_FOLDERS = ("testbed", "tasks", "training", "viz", "assets", "pyproject.toml")
 
 
+#: the packages whose floating point a cell's actions depend on (constraints.txt pins them):
+#: MuJoCo 4.1.0 and 4.2.0, for one, act differently on some mountain-car starts
+SIMULATION_STACK = ("mujoco", "torch", "numpy", "gymnasium")
+
+
+def simulation_stack(versions: dict | None = None) -> dict:
+    """The :data:`SIMULATION_STACK` versions in ``versions`` (a cell's provenance; those
+    installed when None). A provenance from before numpy was recorded leaves it out."""
+    versions = provenance() if versions is None else versions
+    return {name: versions[name] for name in SIMULATION_STACK if name in versions}
+
+
+def stack_differences(recorded: dict, installed: dict | None = None) -> list[str]:
+    """``name recorded -> installed`` for each package of the stack whose installed version
+    differs from the one ``recorded`` (a :func:`simulation_stack`)."""
+    installed = simulation_stack() if installed is None else installed
+    return [f"{name} {version} -> {installed.get(name)}" for name, version in recorded.items()
+            if installed.get(name) != version]
+
+
 @functools.cache
 def provenance() -> dict:
     """What produced a cell: package versions, the source commit (when run from a git
     checkout, and whether it had uncommitted changes) and the machine."""
     versions = {"aif_testbed": testbed.__version__, "mujoco": mujoco.__version__,
-                "torch": torch.__version__, "gymnasium": gym.__version__,
-                "python": platform.python_version()}
+                "torch": torch.__version__, "numpy": numpy.__version__,
+                "gymnasium": gym.__version__, "python": platform.python_version()}
     with contextlib.suppress(ImportError):
         import stable_baselines3
 

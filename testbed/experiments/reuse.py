@@ -7,9 +7,10 @@ from __future__ import annotations
 import dataclasses
 import pathlib
 
-from testbed.experiments.evaluation import EVALUATION_SCORES, SELECTION_SEED
+from testbed.experiments.evaluation import EPISODE_DIGESTS, EVALUATION_SCORES, SELECTION_SEED
 from testbed.experiments.kept_models import model_fingerprint, pack_model
 from testbed.experiments.protocols import ActiveInferenceArm, Cell, Protocol, chosen_tree, tree_key
+from testbed.experiments.provenance import simulation_stack
 from testbed.experiments.store import (
     cell_of,
     evaluated_before_resets,
@@ -96,7 +97,8 @@ def _known_evaluations(out: pathlib.Path, cell: Cell, protocol: Protocol,
             continue
         horizon, rho = chosen_tree(stored.get("horizon_selection"), other.planner)
         known.setdefault(tree_key(horizon, rho), {
-            **_origin(stored), **{key: stored[key] for key in EVALUATION_SCORES}})
+            **_origin(stored), **{key: stored[key] for key in (*EVALUATION_SCORES, EPISODE_DIGESTS)
+                                  if key in stored}})
     return known
 
 
@@ -120,6 +122,9 @@ def _known_selections(out: pathlib.Path, cell: Cell, protocol: Protocol,
 
 
 def _origin(stored: dict) -> dict:
-    """Where copied scores come from: the stored cell's name, commit and device type."""
-    return {"cell": cell_of(stored).name, "commit": stored.get("provenance", {}).get("commit"),
-            "device": stored.get("device", {}).get("type", "cpu")}  # before: all on the CPU
+    """Where copied scores come from: the stored cell's name, commit, device type and the
+    simulation stack it acted with (another stack's floating point may act otherwise)."""
+    made_by = stored.get("provenance", {})
+    return {"cell": cell_of(stored).name, "commit": made_by.get("commit"),
+            "device": stored.get("device", {}).get("type", "cpu"),  # before: all on the CPU
+            "stack": simulation_stack(made_by)}

@@ -19,7 +19,7 @@ from testbed.experiments.dqn import EPISODE_EPSILON
 from testbed.experiments.evaluation import EVALUATION_PROTOCOL, EVALUATION_SEED, SELECTION_SEED
 from testbed.experiments.kept_models import KEPT_MODEL_FILES, model_fingerprint
 from testbed.experiments.protocols import PROTOCOLS, TASKS, Cell, Protocol
-from testbed.experiments.provenance import replay_command
+from testbed.experiments.provenance import replay_command, simulation_stack
 from testbed.faults import fault_point
 
 
@@ -78,6 +78,22 @@ def read_stored(path: pathlib.Path) -> dict:
 def stored_cell(out: pathlib.Path, cell: Cell) -> dict | None:
     path = cell_path(out, cell)
     return read_stored(path) if path.is_file() else None
+
+
+def evaluation_stack(path: pathlib.Path, stored: dict) -> dict:
+    """The simulation stack a stored cell's evaluation acted with: its own provenance's, or,
+    for an evaluation copied from another cell, that cell's (recorded with the copy since
+    2026-12-25; before, read from the source cell beside it)."""
+    copied = stored.get("evaluation_from")
+    if not copied:
+        return simulation_stack(stored.get("provenance", {}))
+    if "stack" in copied:
+        return copied["stack"]
+    source = pathlib.Path(path).parent / f"{copied['cell']}.json"
+    if not source.is_file():
+        raise ValueError(f"{path} copied its evaluation from {copied['cell']}, which is not "
+                         f"beside it ({source}), so the stack it acted with is unknown")
+    return simulation_stack(read_stored(source).get("provenance", {}))
 
 
 def is_done(out: pathlib.Path, cell: Cell) -> bool:
