@@ -201,7 +201,8 @@ class RacingEnv(MujocoEnv):
     Terminates when the car is back on the first tile with over 95% of the tiles visited
     (a lap), or off the playfield; truncated after 1,000 steps (set at registration).
     ``info``: ``on_road``, ``tile``, ``tiles_visited``, ``n_tiles``, ``lap_fraction``, ``x``,
-    ``y``, ``yaw``, ``speed``, ``lateral_offset`` and ``success`` (a lap completed).
+    ``y``, ``yaw``, ``speed``, ``lateral_offset``, ``heading_error`` (yaw less the road's
+    direction) and ``success`` (a lap completed).
 
     ## Arguments
     ``obs_mode``, ``action_set``, ``render_mode`` (``"rgb_array"``), ``image_size``,
@@ -256,9 +257,12 @@ class RacingEnv(MujocoEnv):
     def _task_observation(self, mode):
         x, y, yaw = self.physics.pose()
         forward, lateral_speed, yaw_rate = self.physics.planar_velocity()
-        heading_error = math.remainder(yaw - float(self.track.heading[self._tile]), 2 * math.pi)
         return np.array([x, y, math.cos(yaw), math.sin(yaw), forward, lateral_speed, yaw_rate,
-                         self._lateral, heading_error], dtype=np.float32)
+                         self._lateral, self._heading_error(yaw)], dtype=np.float32)
+
+    def _heading_error(self, yaw: float) -> float:
+        """The car's yaw less the road's direction at its tile, in [-pi, pi]."""
+        return math.remainder(yaw - float(self.track.heading[self._tile]), 2 * math.pi)
 
     def _task_check_options(self, options):
         if "track" in options:
@@ -318,6 +322,7 @@ class RacingEnv(MujocoEnv):
                 "tiles_visited": int(self.visited.sum()), "n_tiles": self.track.n_tiles,
                 "lap_fraction": float(self.visited.mean()), "x": x, "y": y, "yaw": yaw,
                 "speed": math.hypot(forward, lateral_speed), "lateral_offset": self._lateral,
+                "heading_error": self._heading_error(yaw),
                 "success": bool(self._lap_complete)}  # a lap, not a crash or a time-out
 
     def _task_before_render(self) -> None:

@@ -136,6 +136,19 @@ def test_each_tile_pays_once_and_the_lap_completes():
     assert reward == pytest.approx(-0.1)
 
 
+def test_info_gives_the_offset_and_heading_relative_to_the_road():
+    env = RacingEnv("state")
+    env.reset(seed=3)
+    start, heading = env.track.centre[0], float(env.track.heading[0])
+    normal = np.array([-np.sin(heading), np.cos(heading)])
+    x, y = start + 0.8 * normal  # 0.8 m left of the centreline, turned 0.5 rad to the left
+    env.physics.place(float(x), float(y), heading + 0.5)
+    observation, *_, info = env.step(np.array([0.0, 0.0, 0.0], np.float32))
+    assert info["heading_error"] == pytest.approx(0.5, abs=0.05)
+    assert abs(info["lateral_offset"]) == pytest.approx(0.8, abs=0.1)
+    assert observation[-1] == pytest.approx(info["heading_error"])  # the state's last field
+
+
 def test_leaving_the_playfield_costs_100_and_ends_the_episode():
     env = RacingEnv("state")
     env.reset(seed=0)
