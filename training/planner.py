@@ -59,6 +59,11 @@ class PlannerConfig:
                                           "floor of the decoded pixels' variance")
     state_variance_floor: float = _option(1e-6, "--state-variance-floor",
                                           "floor of the imagined states' variance")
+    state_statistics: str = _option(
+        "samples", "--state-statistics", "the imagined states' Gaussian for the risk: the "
+        "samples' mean and variance (the paper's), or the moments of the mixture of the "
+        "transition's Gaussians they were drawn from (the same in expectation, far less "
+        "noisy at a small N)", choices=("samples", "moments"))
     precision: str = _option("fp32", "--precision", "fp32 (exact), or bf16: the pixel "
                              "decodes of the ambiguity in bfloat16 (the statistics in float32); "
                              "a CPU with AVX-512 BF16 or AMX", choices=("fp32", "bf16"))
@@ -76,6 +81,9 @@ class PlannerConfig:
             raise ValueError(f"ambiguity must be 'sample' or 'expected', got {self.ambiguity!r}")
         if self.selection not in ("argmin", "sample"):
             raise ValueError(f"selection must be 'argmin' or 'sample', got {self.selection!r}")
+        if self.state_statistics not in ("samples", "moments"):
+            raise ValueError("state_statistics must be 'samples' or 'moments', got "
+                             f"{self.state_statistics!r}")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', got {self.precision!r}")
 
@@ -278,7 +286,11 @@ class Planner:
             states = trajectory[-1].reshape(branches, config.samples, -1)
             # risk and ambiguity of all K steps at once: (K * branches, N, ...) -> (branches, K)
             steps = trajectory.reshape(config.horizon * branches, config.samples, -1)
-            state_stats = _sample_statistics(self.risk_states(steps), config.state_variance_floor)
+            if config.state_statistics == "moments":
+                state_stats = self._mixture_statistics(flat, trajectory, flat_actions)
+            else:
+                state_stats = _sample_statistics(self.risk_states(steps),
+                                                 config.state_variance_floor)
             preference = Gaussian(self.risk_preference.mean.expand_as(state_stats.mean),
                                   self.risk_preference.std.expand_as(state_stats.std))
             risk = kl_divergence(state_stats, preference)
@@ -311,6 +323,25 @@ class Planner:
             probabilities = torch.softmax(-config.gamma * root, 0)
             choice = int(torch.multinomial(probabilities, 1, generator=self.generator))
         return Plan(root, choice, levels, config.rho, config.gamma)
+
+    def _mixture_statistics(self, start: torch.Tensor, trajectory: torch.Tensor,
+                            actions: torch.Tensor) -> Gaussian:
+        """Each step's imagined state as the mixture, over the N samples before it, of the
+        transition's Gaussians: its mean and (diagonal) variance, E[std^2] + Var[mean], in the
+        risk's coordinates; (K * branches, R). The samples' own statistics estimate the same
+        moments, with the noise of N draws on top (at N=2 it dwarfs the preference's pull)."""
+        horizon, flat_size, _ = trajectory.shape
+        previous = torch.cat([start[None], trajectory[:-1]]).flatten(0, 1)
+        prior = self.model.transition(previous, actions.repeat(horizon, 1))
+        means = prior.mean[..., : self.risk_size]
+        noise = prior.std[..., : self.risk_size].square()
+        if self.metric is not None:  # z = (s - m) M^T: the noise's diagonal is (M*M) var
+            means, noise = self.metric(means), noise @ self.metric.matrix.square().T
+        shape = (horizon * (flat_size // self.config.samples), self.config.samples, -1)
+        means, noise = means.reshape(shape), noise.reshape(shape)
+        variance = (noise.mean(1) + means.var(1, unbiased=False)
+                    + self.config.state_variance_floor)
+        return Gaussian(means.mean(1), variance.sqrt())
 
     def _ambiguity_in_chunks(self, steps: torch.Tensor, branches: int):
         """:meth:`_ambiguity` of (K * branches, N, S) states, a few steps per call for images so

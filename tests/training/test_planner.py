@@ -61,6 +61,42 @@ def test_estimate_matches_the_closed_form_within_monte_carlo_error():
     assert plan.action_index == 0  # moving towards the preferred state at +2
 
 
+@pytest.mark.parametrize("metric", [None, RiskMetric(torch.tensor([0.5]), torch.tensor([[2.0]]))])
+def test_mixture_moments_estimate_the_same_risk_as_the_samples(metric):
+    """Both estimate q(s_k)'s mean and variance; at N=20,000 both meet the closed form."""
+    config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
+    plans = {}
+    for statistics in ("samples", "moments"):
+        torch.manual_seed(2)
+        plans[statistics] = Planner(
+            LinearGaussian(), discrete_policies(2), PREFERENCE,
+            PlannerConfig(**{**vars(config), "state_statistics": statistics}),
+            metric=metric).plan(torch.zeros(20_000, 1))
+    torch.testing.assert_close(plans["moments"].levels[0]["risk"],
+                               plans["samples"].levels[0]["risk"], rtol=0.02, atol=0.02)
+    if metric is None:
+        for index, direction in enumerate((1.0, -1.0)):
+            expected = _closed_form_local_g(direction, 4, 0.5)
+            assert float(plans["moments"].G[index]) == pytest.approx(expected, rel=0.01)
+
+
+def test_mixture_moments_are_far_less_noisy_than_two_samples():
+    """At N=2 (racing's) the samples' variance is a chi-square draw of one degree of freedom,
+    so the risk's log-variance term swamps the distance to the preference; the moments use
+    the transition's own variance."""
+    spread = {}
+    for statistics in ("samples", "moments"):
+        config = PlannerConfig(horizon=4, depth=1, samples=2, rho=0.5,
+                               state_statistics=statistics)
+        risks = []
+        for seed in range(200):
+            planner = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE, config,
+                              generator=torch.Generator().manual_seed(seed))
+            risks.append(float(planner.plan(torch.zeros(2, 1)).levels[0]["risk"][0].sum()))
+        spread[statistics] = torch.tensor(risks).std()
+    assert spread["moments"] < spread["samples"] / 3
+
+
 def test_risk_splits_into_the_distance_of_the_mean_and_the_spread():
     torch.manual_seed(1)
     config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
@@ -161,6 +197,7 @@ def test_children_are_weighted_by_softmax_of_minus_gamma_g():
         ({"rho": 0.0}, "rho"),
         ({"rho": -1.0}, "rho"),
         ({"selection": "max"}, "selection"),
+        ({"state_statistics": "median"}, "state_statistics"),
     ],
 )
 def test_invalid_settings_are_refused(change, message):
