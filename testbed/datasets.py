@@ -61,6 +61,9 @@ class GenerationRequest:
     noise: float = 0.0
     env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
     jpeg: bool = False
+    #: steps a random action that replaced the policy's (``noise``) is held: excursions the
+    #: policy then recovers from (the expert back to the road's centre); 1: single steps
+    noise_hold: int = 1
 
     def validate(self) -> None:
         if self.env_id not in gym.registry:
@@ -79,12 +82,20 @@ class GenerationRequest:
             raise DatasetError(f"--max-steps must be positive, got {self.max_steps!r}")
         if not 0.0 <= self.noise <= 1.0:
             raise DatasetError(f"--noise is a probability in [0, 1], got {self.noise!r}")
+        if not isinstance(self.noise_hold, int) or self.noise_hold < 1:
+            raise DatasetError(f"--noise-hold must be a positive number of steps, got "
+                               f"{self.noise_hold!r}")
 
     def episode_seed(self, index: int) -> int:
         return int(np.random.SeedSequence([self.seed, index]).generate_state(1)[0])
 
     def to_json(self) -> dict:
-        return dataclasses.asdict(self)
+        """The fields; ``noise_hold`` only when set, so that datasets recorded before it
+        existed still match their own request (on resume)."""
+        fields = dataclasses.asdict(self)
+        if fields["noise_hold"] == 1:
+            del fields["noise_hold"]
+        return fields
 
 
 @dataclasses.dataclass(frozen=True)

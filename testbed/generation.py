@@ -89,10 +89,16 @@ def rollout_episode(request: GenerationRequest, index: int,
     noise_rng = np.random.default_rng([seed, 1])
     env.action_space.seed(seed)
 
+    held = {"action": None, "steps": 0}  # a random action still being held
+
     def act(observation):
         action = policy(observation)
+        if held["steps"]:
+            held["steps"] -= 1
+            return held["action"]
         if request.noise and noise_rng.random() < request.noise:
             action = env.action_space.sample()
+            held.update(action=action, steps=request.noise_hold - 1)
         return action
 
     observations, infos, actions, rewards, terminations, truncations = [], [], [], [], [], []

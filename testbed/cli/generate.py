@@ -23,6 +23,9 @@ def add_parsers(commands) -> None:
     sub.add_argument("--policy", choices=POLICIES, default="switching")
     sub.add_argument("--noise", type=float, default=0.0,
                      help="probability of replacing the policy's action by a random one")
+    sub.add_argument("--noise-hold", type=arguments.positive, default=1, metavar="STEPS",
+                     help="hold each such random action for STEPS steps: excursions the "
+                          "policy recovers from (default 1)")
     sub.add_argument("--seed", type=arguments.count, default=0)
     sub.add_argument("--workers", type=arguments.positive,
                      help="local worker processes (default 1; not with --ray)")
@@ -52,7 +55,8 @@ def run(args) -> None:
     if args.obs_mode:
         kwargs["obs_mode"] = args.obs_mode
     request = datasets.GenerationRequest(args.env_id, args.episodes, args.policy, args.seed,
-                                         args.max_steps, args.noise, kwargs, args.jpeg)
+                                         args.max_steps, args.noise, kwargs, args.jpeg,
+                                         args.noise_hold)
     bar = arguments.progress_bar(args.episodes, "episodes")
     started, frames = time.perf_counter(), 0
 

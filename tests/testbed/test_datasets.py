@@ -224,6 +224,7 @@ def test_overwrite_refuses_a_folder_that_is_not_a_dataset(tmp_path):
         ({"episodes": 0}, "--episodes must be a positive integer"),
         ({"noise": 2.0}, "--noise is a probability"),
         ({"seed": -1}, "--seed must be a non-negative integer"),
+        ({"noise_hold": 0}, "--noise-hold must be a positive number of steps"),
     ],
 )
 def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
@@ -231,6 +232,20 @@ def test_bad_requests_are_refused_before_any_work(change, message, tmp_path):
     with pytest.raises(datasets.DatasetError, match=message):
         generation.generate(tmp_path / "data", datasets.GenerationRequest(**fields))
     assert not (tmp_path / "data").exists()
+
+
+def test_held_noise_replaces_the_policy_in_runs_of_noise_hold_steps(tmp_path):
+    """Excursions: each random action replacing the expert's is held for noise_hold steps."""
+    request = datasets.GenerationRequest("testbed/RacingDiscrete-v0", 1, "expert", 0, 60,
+                                         noise=1.0, env_kwargs={"obs_mode": "state"},
+                                         noise_hold=6)
+    generation.generate(tmp_path / "held", request)
+    actions = next(datasets.open_dataset(tmp_path / "held").iterate_episodes()).actions
+    blocks = np.asarray(actions).reshape(10, 6)
+    assert (blocks == blocks[:, :1]).all() and len(set(blocks[:, 0])) > 1
+    assert "noise_hold" in datasets.recorded_request(tmp_path / "held")
+    # single-step noise records what it recorded before the option (no field in the request)
+    assert "noise_hold" not in dataclasses.replace(request, noise_hold=1).to_json()
 
 
 def test_an_interrupted_pool_starts_no_new_episodes(tmp_path):
