@@ -12,11 +12,16 @@
   model imagines, and error on other data need not tell whether it imagines this one;
 - probes, where ``info`` holds low-dimensional ground truth: ridge regression and a small
   MLP from posterior means to the true state, fitted on some episodes and scored (R^2 per
-  dimension) on held-out ones. The model itself never saw ``info``.
+  dimension) on held-out ones. The model itself never saw ``info``;
+- action effects (discrete actions): the true change of each probed quantity over the
+  held-out windows in which one action was held, against the change the model imagines
+  under that action (:func:`action_effects`): a planner can only tell its policies apart
+  if the model's imagination depends on the action.
 """
 
 from __future__ import annotations
 
+import gymnasium as gym
 import numpy as np
 import torch
 
@@ -29,6 +34,7 @@ from training.trainer import load_model
 HORIZONS = (1, 10, 30)
 FILTER_STEPS = 5
 PROBE_KEYS_EXCLUDED = {"success"}
+ACTION_HOLD = 10  # steps an action is held in the windows action_effects compares
 
 
 def _episode_tensors(model, episode):
@@ -51,13 +57,47 @@ def _r2(predicted: np.ndarray, actual: np.ndarray) -> list[float]:
     return (1.0 - residual / np.maximum(total, 1e-12)).tolist()
 
 
-def ridge_probe(train_x, train_y, test_x, test_y, penalty: float = 1e-3) -> list[float]:
+def fit_ridge(train_x, train_y, penalty: float = 1e-3):
+    """A ridge regression on standardised features: the fitted ``predict(x)``."""
     mean, scale = train_x.mean(0), train_x.std(0) + 1e-8
     design = np.hstack([(train_x - mean) / scale, np.ones((len(train_x), 1))])
     weights = np.linalg.solve(design.T @ design + penalty * np.eye(design.shape[1]),
                               design.T @ train_y)
-    test_design = np.hstack([(test_x - mean) / scale, np.ones((len(test_x), 1))])
-    return _r2(test_design @ weights, test_y)
+    return lambda x: np.hstack([(x - mean) / scale, np.ones((len(x), 1))]) @ weights
+
+
+def ridge_probe(train_x, train_y, test_x, test_y, penalty: float = 1e-3) -> list[float]:
+    return _r2(fit_ridge(train_x, train_y, penalty)(test_x), test_y)
+
+
+@torch.no_grad()
+def action_effects(model, episodes, probe, keys: list[str], hold: int = ACTION_HOLD) -> dict:
+    """Does the model know what its actions do? For each discrete action, over the windows
+    of ``episodes`` (posterior means (T+1, S), actions (T,), truths (T+1, keys)) in which it
+    was held ``hold`` steps: the true mean change of each probed quantity over the window,
+    and the change the model imagines (the transition's mean rolled ``hold`` steps from the
+    window's first state under that action, read by ``probe``). A model that ignores its
+    actions imagines the same change for every action."""
+    windows = {}
+    for means, actions, truths in episodes:
+        actions = np.asarray(actions).reshape(len(actions), -1)
+        for start in range(len(actions) - hold + 1):
+            if (actions[start:start + hold] == actions[start]).all():
+                windows.setdefault(int(actions[start, 0]), []).append(
+                    (means[start], truths[start + hold] - truths[start]))
+    effects = {}
+    for action, found in sorted(windows.items()):
+        starts = torch.as_tensor(np.stack([state for state, _ in found]))
+        vectors = torch.as_tensor(action_vectors(np.full(len(found), action), model.action_space))
+        states = starts.to(model_device(model))
+        for _ in range(hold):
+            states = model.transition(states, vectors.to(states.device)).mean
+        imagined = probe(states.cpu().numpy()) - probe(starts.numpy())
+        true = np.stack([change for _, change in found])
+        effects[str(action)] = {"windows": len(found), **{
+            key: {"true": float(true[:, i].mean()), "imagined": float(imagined[:, i].mean())}
+            for i, key in enumerate(keys)}}
+    return {"hold": hold, "actions": effects}
 
 
 def mlp_probe(train_x, train_y, test_x, test_y, steps: int = 2000, seed: int = 0) -> list[float]:
@@ -114,6 +154,7 @@ def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons
     baselines = {h: {} for h in horizons}
     probe_keys = None
     frame_sum, frame_count = None, 0
+    discrete, held_out_episodes = isinstance(dataset.action_space, gym.spaces.Discrete), []
     for index, episode in enumerate(dataset.iterate_episodes(range(total))):
         part = "train" if index < split else "test"
         observations, actions = _episode_tensors(model, episode)
@@ -129,6 +170,9 @@ def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons
             if keys == probe_keys:
                 features[part].append(means[0].numpy())
                 truths[part].append(np.stack([episode.infos[k] for k in keys], 1))
+                if part == "test" and discrete:
+                    held_out_episodes.append((means[0].numpy(), episode.actions,
+                                              truths[part][-1]))
         if part != "test":
             continue
         with torch.no_grad():
@@ -149,6 +193,9 @@ def _evaluate(run_dir, data_dir, held_out, samples, seed, max_episodes, horizons
                               strict=True)),
             "mlp": dict(zip(probe_keys, mlp_probe(train_x, train_y, test_x, test_y, seed=seed),
                             strict=True))}
+        if held_out_episodes:
+            result["action_effects"] = action_effects(
+                model, held_out_episodes, fit_ridge(train_x, train_y), probe_keys)
     return result
 
 

@@ -507,3 +507,41 @@ def test_a_precision_the_device_cannot_run_is_refused_before_any_work(monkeypatc
         train(tmp_path / "no-data", tmp_path / "run", ModelConfig(),
               TrainConfig(precision="bf16"))
     assert not (tmp_path / "run").exists()
+
+
+class _Steering:
+    """s' = s + effect[a] (one-hot actions of Discrete(3)); a model that ignores actions has
+    effect all zero."""
+
+    def __init__(self, effect):
+        import gymnasium as gym
+
+        self.action_space = gym.spaces.Discrete(3)
+        self.effect = torch.tensor(effect)
+
+    def parameters(self):
+        return iter(())
+
+    def transition(self, state, action):
+        from training.model import Gaussian
+
+        mean = state + action @ self.effect[:, None]
+        return Gaussian(mean, torch.ones_like(mean))
+
+
+def test_action_effects_compare_held_actions_imagined_and_true():
+    from training.evaluation import action_effects
+
+    rng = np.random.default_rng(0)
+    actions = np.repeat(rng.integers(0, 3, 30), 4)  # runs of 4 steps
+    effect = np.array([0.0, 1.0, -1.0], np.float32)  # per step: forward, left, right
+    truth = np.concatenate([[0.0], np.cumsum(effect[actions])])[:, None]
+    means = truth.astype(np.float32)  # the posterior reads the state exactly
+    episodes = [(means, actions, truth)]
+    knows = action_effects(_Steering(effect), episodes, lambda x: x, ["offset"], hold=4)
+    blind = action_effects(_Steering([0.0, 0.0, 0.0]), episodes, lambda x: x, ["offset"], hold=4)
+    for action, change in (("0", 0.0), ("1", 4.0), ("2", -4.0)):
+        assert knows["actions"][action]["offset"]["true"] == pytest.approx(change)
+        assert knows["actions"][action]["offset"]["imagined"] == pytest.approx(change)
+        assert blind["actions"][action]["offset"]["imagined"] == pytest.approx(0.0)
+    assert knows["actions"]["1"]["windows"] >= 10
