@@ -437,6 +437,11 @@ def test_bench_rows_for_racing_and_the_planner(capsys):
     assert rows["decision, mountain car K=30 D=3 N=100 P=2, unfused/fused"][
         "median"] == pytest.approx(unfused["median"] / batched)
     assert rows["decision, racing K=10 D=2 N=2 P=3, 240 decodes"]["median"] > 0
+    pixel_car = next(name for name in rows if name.startswith(
+        "decision, mountain car pixels 64x64") and name.endswith("stride 1/5"))
+    exact, strided = (rows[pixel_car.replace("stride 1/5", kind)]["median"]
+                      for kind in ("stride 1 (exact)", "stride 5"))
+    assert rows[pixel_car]["median"] == pytest.approx(exact / strided)
 
 
 def test_demo_runs_the_whole_pipeline(tmp_path, capsys, monkeypatch):
@@ -544,6 +549,27 @@ def test_train_records_losses_and_reconstructions_for_rerun(tmp_path, monkeypatc
     losses = [[json.loads(line)["loss"] for line in (tmp_path / run / "metrics.jsonl")
                .read_text().splitlines()] for run in ("run", "plain")]
     assert losses[0] == losses[1]
+
+
+def test_train_learns_the_pixel_sigma_when_asked(tmp_path, capsys):
+    data = tmp_path / "data"
+    assert main(["generate", "testbed/MountainCar-v1", "--episodes", "2", "--max-steps", "20",
+                 "--obs-mode", "pixels", "--out", str(data)]) == 0
+    train = ["train", "testbed/MountainCar-v1", "--data", str(data), "--preset", "debug",
+             "--steps", "5"]
+    with pytest.raises(SystemExit):
+        main([*train, "--out", str(tmp_path / "bad"), "--learn-pixel-std", "maybe"])
+    assert "expected true or false, got 'maybe'" in capsys.readouterr().err
+    assert not (tmp_path / "bad").exists()
+    assert main([*train, "--out", str(tmp_path / "run"), "--learn-pixel-std", "true"]) == 0
+    config = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert config["model"]["learn_pixel_std"] is True
+    from training.trainer import load_checkpoint
+
+    payload = load_checkpoint(tmp_path / "run" / "checkpoint.pt")
+    weights = next(value for value in payload.values()
+                   if isinstance(value, dict) and "pixel_log_std" in value)
+    assert float(weights["pixel_log_std"].abs().max()) > 0  # it moved from the paper's 1
 
 
 def test_the_warehouse_protocol_script_compares_agents_on_the_same_layouts(tmp_path, capsys):

@@ -64,6 +64,10 @@ class PlannerConfig:
         "samples' mean and variance (the paper's), or the moments of the mixture of the "
         "transition's Gaussians they were drawn from (the same in expectation, far less "
         "noisy at a small N)", choices=("samples", "moments"))
+    ambiguity_stride: int = _option(
+        1, "--ambiguity-stride", "for the ambiguity decode the first, every this many and the "
+        "last imagined step, the steps between interpolated linearly (1: every step, eq. 10 "
+        "exact); a pixel model's decodes are most of a decision")
     precision: str = _option("fp32", "--precision", "fp32 (exact), or bf16: the pixel "
                              "decodes of the ambiguity in bfloat16 (the statistics in float32); "
                              "a CPU with AVX-512 BF16 or AMX", choices=("fp32", "bf16"))
@@ -81,6 +85,10 @@ class PlannerConfig:
             raise ValueError(f"ambiguity must be 'sample' or 'expected', got {self.ambiguity!r}")
         if self.selection not in ("argmin", "sample"):
             raise ValueError(f"selection must be 'argmin' or 'sample', got {self.selection!r}")
+        if not isinstance(self.ambiguity_stride, int) or not (
+                1 <= self.ambiguity_stride <= self.horizon):
+            raise ValueError(f"ambiguity_stride must be an integer in [1, K={self.horizon}], "
+                             f"got {self.ambiguity_stride!r}")
         if self.state_statistics not in ("samples", "moments"):
             raise ValueError("state_statistics must be 'samples' or 'moments', got "
                              f"{self.state_statistics!r}")
@@ -345,14 +353,34 @@ class Planner:
 
     def _ambiguity_in_chunks(self, steps: torch.Tensor, branches: int):
         """:meth:`_ambiguity` of (K * branches, N, S) states, a few steps per call for images so
-        that one decoder batch stays near ``DECODE_BATCH`` images."""
+        that one decoder batch stays near ``DECODE_BATCH`` images. With an ``ambiguity_stride``
+        of s, only the first step, steps s, 2s, ... and the last are decoded, the values of the
+        steps between linear between theirs."""
+        horizon, stride = self.config.horizon, self.config.ambiguity_stride
+        decoded = sorted({0, *range(stride - 1, horizon, stride), horizon - 1})
+        if len(decoded) < horizon:
+            steps = steps.reshape(horizon, branches, *steps.shape[1:])[decoded].flatten(0, 1)
         per_step = branches * self.config.samples
-        chunk = self.config.horizon
+        chunk = len(decoded)
         if getattr(self.model, "is_image", False):
             chunk = max(1, DECODE_BATCH // per_step)
         parts = [self._ambiguity(part.flatten(0, 1), len(part))
                  for part in steps.split(chunk * branches)]
-        return tuple(torch.cat(values) for values in zip(*parts, strict=True))
+        values = tuple(torch.cat(values) for values in zip(*parts, strict=True))
+        if len(decoded) == horizon:
+            return values
+        # the steps between two decoded ones: linear between their values
+        position = torch.arange(horizon, dtype=torch.float32)
+        known = torch.tensor(decoded, dtype=torch.float32)
+        right = torch.searchsorted(known, position).clamp(1, len(decoded) - 1)
+        weight = ((position - known[right - 1]) / (known[right] - known[right - 1]))
+        interpolated = []
+        for value in values:
+            value = value.reshape(len(decoded), branches, *value.shape[1:])
+            shape = (horizon,) + (1,) * (value.ndim - 1)
+            w = weight.to(value.device).reshape(shape)
+            interpolated.append(((1 - w) * value[right - 1] + w * value[right]).flatten(0, 1))
+        return tuple(interpolated)
 
     def _ambiguity(self, flat_states: torch.Tensor, branches: int):
         """Per-branch ambiguity (before 1/rho), the mean predicted observation and the

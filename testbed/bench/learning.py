@@ -153,6 +153,7 @@ def planner_rows(repeats: int, cpu: str) -> list[dict]:
             rows.append(row("decision, racing K=10 D=2 N=2 P=3, 240 decodes", "ms", racing,
                             renderer="n/a (table-A1 decoder, 64x64)", cpu=cpu))
             rows += _racing_precision_rows(repeats, cpu)
+            rows += _pixel_mountain_car_rows(repeats, cpu)
             if torch.cuda.is_available():
                 rows += _gpu_planner_rows(model, pixels, repeats,
                                           functools.partial(planner.plan, belief), cpu)
@@ -184,6 +185,29 @@ def _racing_precision_rows(repeats: int, cpu: str) -> list[dict]:
         rows.append(ratio_row(f"{name}, fp32/bf16", samples["fp32"], samples["bf16"],
                               renderer="n/a", cpu=cpu))
     return rows
+
+
+def _pixel_mountain_car_rows(repeats: int, cpu: str) -> list[dict]:
+    """A mountain-car decision from its 64x64 side view with the ``cpu`` preset's model
+    (K=30, D=3, N=10: 4,200 decodes), in bf16 where the CPU has it, decoding every step (eq. 10
+    exact) and with ``--ambiguity-stride 5`` (steps 1, 5, 10, ... 30: 1,120 decodes)."""
+    space = gym.spaces.Box(0, 255, (64, 64, 3), np.uint8)
+    model_config, _ = trainer.preset("cpu", space, "testbed/MountainCar-v1")
+    model = StateSpaceModel(space, gym.spaces.Discrete(2), model_config).eval()
+    preference = Gaussian(torch.zeros(model.state_dim), torch.ones(model.state_dim))
+    belief = torch.randn(10, model.state_dim)
+    precision = "bf16" if torch.ops.mkldnn._is_mkldnn_bf16_supported() else "fp32"
+    planners = {stride: Planner(model, discrete_policies(2), preference, PlannerConfig(
+        horizon=30, depth=3, samples=10, precision=precision, state_statistics="moments",
+        ambiguity_stride=stride)) for stride in (1, 5)}
+    samples = {stride: [] for stride in planners}
+    for _ in range(repeats):
+        for stride, planner in planners.items():
+            samples[stride] += _decision_ms(lambda planner=planner: planner.plan(belief), 1, 1)
+    name = f"decision, mountain car pixels 64x64 K=30 D=3 N=10 P=2, cpu preset, {precision}"
+    return [row(f"{name}, stride 1 (exact)", "ms", samples[1], renderer="n/a", cpu=cpu),
+            row(f"{name}, stride 5", "ms", samples[5], renderer="n/a", cpu=cpu),
+            ratio_row(f"{name}, stride 1/5", samples[1], samples[5], renderer="n/a", cpu=cpu)]
 
 
 def _gpu_planner_rows(model, pixels, repeats: int, racing_on_cpu, cpu: str) -> list[dict]:

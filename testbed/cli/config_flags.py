@@ -15,7 +15,17 @@ import typing
 
 from testbed.cli import arguments
 
-_TYPES = {int: int, float: float, str: str}
+
+def _boolean(text: str) -> bool:
+    """``true``/``false`` (any case, or 1/0, yes/no), as :func:`as_flags` writes them back."""
+    value = {"true": True, "1": True, "yes": True, "false": False, "0": False, "no": False}.get(
+        text.lower())
+    if value is None:
+        raise argparse.ArgumentTypeError(f"expected true or false, got {text!r}")
+    return value
+
+
+_TYPES = {int: int, float: float, str: str, bool: _boolean}
 
 
 def _flag(field: dataclasses.Field) -> str:
@@ -30,7 +40,7 @@ def _parser_of(field: dataclasses.Field, hint) -> typing.Callable[[str], typing.
         raise TypeError(f"{field.name}: a field of type {hint} cannot be a flag")
     kind, low = kinds[0], field.metadata.get("minimum")
     if low is None:
-        return kind
+        return _TYPES[kind]
     strict = field.metadata.get("strict", False)
     if kind is float:
         return arguments.finite(low, above=strict)

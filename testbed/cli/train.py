@@ -29,8 +29,8 @@ def add_parsers(commands) -> None:
     sub.add_argument("--out", required=True, help="run folder")
     sub.add_argument("--preset", choices=tuple(PRESETS), default="paper")
     config_flags.add_flags(sub, trainer.TrainConfig, prefix="train", defaults="the preset's")
-    config_flags.add_flags(sub, ModelConfig, prefix="model", names=("recurrent_size",),
-                           defaults="the preset's")
+    config_flags.add_flags(sub, ModelConfig, prefix="model",
+                           names=("recurrent_size", "learn_pixel_std"), defaults="the preset's")
     sub.add_argument("--rrd", type=arguments.rrd_path,
                      help="record losses and periodic reconstructions for Rerun")
     sub.add_argument("--resume", action="store_true", help="continue the run in --out")
