@@ -438,6 +438,22 @@ def _recorded_beliefs(model, dataset, samples: int) -> list[torch.Tensor]:
     return beliefs
 
 
+def _debug_pixel_model(image_dataset, folder, samples: int):
+    """A debug-preset model trained on the 16x16 image dataset, the filter's beliefs along its
+    episodes (:func:`_recorded_beliefs`) and a preference at the first one."""
+    import gymnasium as gym
+    import numpy as np
+
+    from training.trainer import load_model, preset, train
+
+    space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
+    model_config, config = preset("debug", space)
+    train(image_dataset, folder / "run", model_config, config, cache_root=folder / "cache")
+    model = load_model(folder / "run", space, gym.spaces.Discrete(2))
+    beliefs = _recorded_beliefs(model, image_dataset, samples=samples)
+    return model, beliefs, Gaussian(beliefs[0].mean(0), torch.ones(model.state_dim))
+
+
 class _ConstantAmbiguity(Planner):
     """A stub that skips the decodes: every branch gets the same ambiguity."""
 
@@ -453,17 +469,9 @@ def test_bf16_decodes_choose_the_exact_policy_on_a_recorded_run(image_dataset, t
     """The bf16 ambiguity picks the policy exact eq. 10 picks on >= 95% of the decisions along
     the recorded episodes, at rho=1e-4 (the ambiguity decides) and rho=1; a planner whose
     ambiguity is a constant does not, so the check can fail."""
-    import gymnasium as gym
     import numpy as np
 
-    from training.trainer import load_model, preset, train
-
-    space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
-    model_config, config = preset("debug", space)
-    train(image_dataset, tmp_path / "run", model_config, config, cache_root=tmp_path / "cache")
-    model = load_model(tmp_path / "run", space, gym.spaces.Discrete(2))
-    beliefs = _recorded_beliefs(model, image_dataset, samples=2)
-    preference = Gaussian(beliefs[0].mean(0), torch.ones(model.state_dim))
+    model, beliefs, preference = _debug_pixel_model(image_dataset, tmp_path, samples=2)
     agreement = {}
     for rho in (1e-4, 1.0):
         settings = dict(horizon=5, depth=2, samples=2, rho=rho)
@@ -491,17 +499,9 @@ def test_decoding_a_third_of_the_steps_agrees_with_eq_10_as_eq_10_agrees_with_it
     approximation that decodes other samples can meet: here exact eq. 10 agrees with itself on
     about half the decisions (N=4), so the issue's 95% is out of any such method's reach. The
     constant-ambiguity stub falls below the bar at rho=1e-4."""
-    import gymnasium as gym
     import numpy as np
 
-    from training.trainer import load_model, preset, train
-
-    space = gym.spaces.Box(0, 255, (16, 16, 3), np.uint8)
-    model_config, config = preset("debug", space)
-    train(image_dataset, tmp_path / "run", model_config, config, cache_root=tmp_path / "cache")
-    model = load_model(tmp_path / "run", space, gym.spaces.Discrete(2))
-    beliefs = _recorded_beliefs(model, image_dataset, samples=4)
-    preference = Gaussian(beliefs[0].mean(0), torch.ones(model.state_dim))
+    model, beliefs, preference = _debug_pixel_model(image_dataset, tmp_path, samples=4)
     agreement = {}
     for rho in (1e-4, 1.0):
         settings = dict(horizon=10, depth=2, samples=4, rho=rho)
