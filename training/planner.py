@@ -64,6 +64,11 @@ class PlannerConfig:
         "samples' mean and variance (the paper's), or the moments of the mixture of the "
         "transition's Gaussians they were drawn from (the same in expectation, far less "
         "noisy at a small N)", choices=("samples", "moments"))
+    risk: str = _option(
+        "kl", "--risk", "the risk of eq. 10: the KL of the imagined states from the preferred "
+        "ones (the paper's), or its distance part alone, 0.5 ||(mean - preferred) / std||^2 "
+        "(without the spread part, which rewards futures the model is unsure of)",
+        choices=("kl", "distance"))
     ambiguity_stride: int = _option(
         1, "--ambiguity-stride", "for the ambiguity decode the first, every this many and the "
         "last imagined step, the steps between interpolated linearly (1: every step, eq. 10 "
@@ -89,6 +94,8 @@ class PlannerConfig:
                 1 <= self.ambiguity_stride <= self.horizon):
             raise ValueError(f"ambiguity_stride must be an integer in [1, K={self.horizon}], "
                              f"got {self.ambiguity_stride!r}")
+        if self.risk not in ("kl", "distance"):
+            raise ValueError(f"risk must be 'kl' or 'distance', got {self.risk!r}")
         if self.state_statistics not in ("samples", "moments"):
             raise ValueError("state_statistics must be 'samples' or 'moments', got "
                              f"{self.state_statistics!r}")
@@ -304,6 +311,8 @@ class Planner:
             risk = kl_divergence(state_stats, preference)
             # the part of the KL from the mean's distance to the preference; the rest is spread
             distance = 0.5 * (((state_stats.mean - preference.mean) / preference.std) ** 2).sum(-1)
+            if config.risk == "distance":
+                risk = distance
             entropy, means, variance = self._ambiguity_in_chunks(steps, branches)
             risk, entropy = _per_branch(risk, branches), _per_branch(entropy, branches)
             distance = _per_branch(distance, branches)

@@ -97,6 +97,19 @@ def test_mixture_moments_are_far_less_noisy_than_two_samples():
     assert spread["moments"] < spread["samples"] / 3
 
 
+def test_the_distance_risk_is_the_kls_distance_part_alone():
+    config = PlannerConfig(horizon=4, depth=1, samples=500, rho=0.5)
+    plans = {}
+    for risk in ("kl", "distance"):
+        planner = Planner(LinearGaussian(), discrete_policies(2), PREFERENCE,
+                          PlannerConfig(**{**vars(config), "risk": risk}),
+                          generator=torch.Generator().manual_seed(3))
+        plans[risk] = planner.plan(torch.zeros(500, 1)).levels[0]
+    torch.testing.assert_close(plans["distance"]["risk"], plans["kl"]["risk_distance"])
+    assert not torch.allclose(plans["distance"]["risk"], plans["kl"]["risk"])
+    torch.testing.assert_close(plans["distance"]["ambiguity"], plans["kl"]["ambiguity"])
+
+
 def test_risk_splits_into_the_distance_of_the_mean_and_the_spread():
     torch.manual_seed(1)
     config = PlannerConfig(horizon=4, depth=1, samples=20_000, rho=0.5)
@@ -198,6 +211,7 @@ def test_children_are_weighted_by_softmax_of_minus_gamma_g():
         ({"rho": -1.0}, "rho"),
         ({"selection": "max"}, "selection"),
         ({"state_statistics": "median"}, "state_statistics"),
+        ({"risk": "entropy"}, "risk must be"),
     ],
 )
 def test_invalid_settings_are_refused(change, message):
