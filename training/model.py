@@ -48,9 +48,9 @@ class ModelConfig:
     # concat (table A1's warehouse robot)
     encoder_hidden: int = 128
     learn_pixel_std: bool = dataclasses.field(default=False, metadata={
-        "help": "learn the pixels' sigma (one per channel) instead of the paper's fixed 1: "
-                "with sigma 1 a small object (the mountain car's 20 of 4,096 pixels) is not "
-                "worth its KL, and the posterior ignores the image", "metavar": "true|false"})
+        "help": "learn the pixels' sigma (one per channel) instead of the paper's fixed 1, "
+                "which weighs a small object (the mountain car is 20 of 4,096 pixels) "
+                "lightly against the KL", "metavar": "true|false"})
     # > 0: the transition is an LSTM cell of this many units (the paper's warehouse model).
     # Its memory (h, c) rides in the state vector after the stochastic part, deterministic,
     # so every consumer still sees one Markov state of `StateSpaceModel.state_dim` numbers.
