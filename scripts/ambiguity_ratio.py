@@ -32,7 +32,8 @@ from training.agent import (
     initial_states_from_dataset,
     preference_from_demonstration,
 )
-from training.planner import PlannerConfig, leaf_path_mean
+from training.plan_report import leaf_path_mean
+from training.planner import PlannerConfig
 from training.trainer import load_model
 
 VARIANTS = {"random": "testbed/MountainCarRandomVelocity-v1", "zero": "testbed/MountainCar-v1"}

@@ -241,7 +241,8 @@ def test_decision_bars_stay_readable_for_a_deep_tree(tmp_path, monkeypatch, dept
     import torch
 
     import viz.plots
-    from training.planner import Plan, leaf_summaries
+    from training.plan_report import leaf_summaries
+    from training.planner import Plan
 
     generator = torch.Generator().manual_seed(0)
     levels = [{key: torch.rand(2 ** (level + 1), 3, generator=generator)

@@ -56,7 +56,7 @@ ROWS_FROM = 13  # leaves from which the bars lie in rows: D=6 with two actions h
 def policy_bars(plan, labels: list[str], out, title: str = "") -> pathlib.Path:
     """Risk, ambiguity and G of every leaf policy of one decision (figures 6 and 7): side by
     side for a few policies, one row each for a deep tree, the lowest G in bold."""
-    from training.planner import leaf_summaries
+    from training.plan_report import leaf_summaries
 
     names, risks, ambiguities = zip(*leaf_summaries(plan, labels), strict=True)
     totals = np.add(risks, ambiguities)

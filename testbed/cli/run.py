@@ -20,6 +20,7 @@ from testbed import atomic
 from testbed.cli import CommandError, arguments, config_flags
 from testbed.episodes import ActionFingerprint, record_demonstration, run_episode
 from training import agent as agents
+from training import plan_report
 from training import planner as planning
 from training.devices import check_precision, describe_device
 from training.runs import RunFolderError, read_run
@@ -312,7 +313,7 @@ def _explain(agent, config, labels, step: int, observation, out_dir: pathlib.Pat
     if step == 0 and agent.effective_starts is not None:
         print(f"first belief: {config.samples} draws from the initial states, effectively "
               f"{agent.effective_starts:.1f} of them")
-    print(planning.explain(agent.last_plan, labels))
+    print(plan_report.explain(agent.last_plan, labels))
     stem = "first-decision" if step == 0 else f"decision-step{step}"
     bars = policy_bars(agent.last_plan, labels, out_dir / f"{stem}-rho{config.rho:g}{suffix}.png",
                        f"{name}, K={config.horizon} D={config.depth} N={config.samples} "

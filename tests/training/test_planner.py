@@ -7,15 +7,13 @@ import pytest
 import torch
 
 from training.model import Gaussian
+from training.plan_report import explain, rho_sweep, root_G_at
 from training.planner import (
     Planner,
     PlannerConfig,
     RiskMetric,
     discrete_policies,
-    explain,
     loop_root_G,
-    rho_sweep,
-    root_G_at,
 )
 
 
