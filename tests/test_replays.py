@@ -89,6 +89,15 @@ def test_a_copied_evaluation_is_checked_against_the_stack_of_the_cell_it_came_fr
     assert "mujoco 4.1.0 -> " in capsys.readouterr().err
 
 
+def test_a_copied_evaluation_whose_source_is_missing_is_refused_with_a_reason(tmp_path, capsys):
+    stored = json.loads((CELLS / "active-inference-plus-select-rho-100ep-seed0.json").read_text())
+    path = _copy_cell("active-inference-plus-select-rho-100ep-seed0", tmp_path,
+                      evaluation_from={"cell": "gone-seed0", "commit": "abc"})
+    assert "stack" not in stored["evaluation_from"]  # an older copy: the source tells
+    assert main(["replay", str(path), "--episodes", "1"]) == 2
+    assert "copied its evaluation from gone-seed0" in capsys.readouterr().err
+
+
 def test_a_replay_names_the_first_episode_that_acts_otherwise(tmp_path, capsys):
     name = "active-inference-plus-select-rho-10ep-seed7"
     recorded = [digest for _, digest in DIGESTS["cells"][name]["episodes"][:2]]

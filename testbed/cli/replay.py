@@ -41,7 +41,10 @@ def run(args) -> None:
     if not line or not recorded:
         raise CommandError(f"{path} holds no replay line and action digest: only "
                            "active-inference cells with a kept model can be replayed")
-    stack = store.evaluation_stack(path, stored)
+    try:
+        stack = store.evaluation_stack(path, stored)
+    except (OSError, ValueError) as error:
+        raise CommandError(str(error)) from error
     differences = stack_differences(stack)
     if differences and not args.any_stack:
         raise CommandError(
@@ -49,6 +52,8 @@ def run(args) -> None:
             f"), whose floating point may act otherwise; install the cell's in a separate "
             f"environment (pip install {_pins(stack)}) or pass --any-stack")
     argv = shlex.split(line)[1:]
+    if "--out" not in argv:  # cells before 2026-12-16 wrote beside the kept model
+        argv += ["--out", f"runs/replay/{path.stem}"]
     model = pathlib.Path(argv[argv.index("--model") + 1])
     if not model.is_dir():
         raise CommandError(f"the replay line's model {model} is not a folder here: run "
